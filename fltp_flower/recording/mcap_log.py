@@ -1,0 +1,145 @@
+"""The MCAP round log of a run (SPEC §7): JSON messages with JSON Schema, one chunk flushed per round.
+
+Topics (schemas in `SCHEMAS`, documented in docs/mcap-schema.md):
+  /fl/run               config, versions, seed (once)
+  /fl/clients           per-client K_c, κ̄_c, city (once, after the complexity protocol)
+  /fl/round/candidates  the query pool and every value used by the selector
+  /fl/round/selection   the selected ids and the rule that chose each
+  /fl/round/train       per-client loss, examples, duration
+  /fl/round/eval        server-side validation metrics, overall and per stratum
+  /fl/round/failures    clients that errored, timed out or sent a rejected update
+
+`RoundLog.flush()` after every round ends the open chunk and fsyncs, so a killed run keeps every finished round;
+`read_log()` reads a finished file and recovers a torn one.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+from mcap.exceptions import McapError
+from mcap.reader import NonSeekingReader
+from mcap.well_known import MessageEncoding, SchemaEncoding
+from mcap.writer import Writer
+
+_NUM = {"type": "number"}
+_INT = {"type": "integer"}
+_IDS = {"type": "array", "items": _INT}
+
+
+def _obj(props: dict[str, Any], required: list[str] | None = None) -> dict[str, Any]:
+    return {"type": "object", "properties": props, "required": required or list(props)}
+
+
+_CLIENT_VALUE = _obj({"id": _INT, "value": _NUM, "num_examples": _INT}, ["id", "value"])
+SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
+    "/fl/run": ("fltp.Run", _obj({"config": {"type": "object"}, "versions": {"type": "object"}, "seed": _INT})),
+    "/fl/clients": (
+        "fltp.Clients",
+        _obj({"clients": {"type": "array", "items": _obj(
+            {"id": _INT, "num_examples": _INT, "kappa_mean": _NUM, "city": {"type": "string"}})}}),
+    ),
+    "/fl/round/candidates": (
+        "fltp.Candidates",
+        _obj({"round": _INT, "pool": _IDS, "value_name": {"type": "string"},
+              "values": {"type": "array", "items": _CLIENT_VALUE}}),
+    ),
+    "/fl/round/selection": (
+        "fltp.Selection",
+        _obj({"round": _INT, "strategy": {"type": "string"}, "selected": _IDS,
+              "rules": {"type": "array", "items": _obj({"id": _INT, "rule": {"type": "string"}})}}),
+    ),
+    "/fl/round/train": (
+        "fltp.Train",
+        _obj({"round": _INT, "clients": {"type": "array", "items": _obj(
+            {"id": _INT, "loss": _NUM, "num_examples": _INT, "duration_s": _NUM})}}),
+    ),
+    "/fl/round/eval": (
+        "fltp.Eval",
+        _obj({"round": _INT, "metrics": {"type": "object", "additionalProperties": _NUM}}),
+    ),
+    "/fl/round/failures": (
+        "fltp.Failures",
+        _obj({"round": _INT, "phase": {"type": "string"}, "failures": {"type": "array", "items": _obj(
+            {"id": _INT, "reason": {"type": "string"}}, ["id", "reason"])}}),
+    ),
+}
+
+
+class RoundLog:
+    """Writer of one run's `.mcap`; use as a context manager or call `close()`."""
+
+    def __init__(self, path: str | Path, metadata: dict[str, str] | None = None) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = self.path.open("wb")
+        self._writer = Writer(self._file)
+        self._writer.start(profile="", library="fltp-flower")
+        self._channels = {
+            topic: self._writer.register_channel(
+                topic,
+                MessageEncoding.JSON,
+                self._writer.register_schema(name, SchemaEncoding.JSONSchema, json.dumps(schema).encode()),
+            )
+            for topic, (name, schema) in SCHEMAS.items()
+        }
+        if metadata:
+            self._writer.add_metadata("run", {k: str(v) for k, v in metadata.items()})
+        self._sequence = 0
+
+    def log(self, topic: str, message: dict[str, Any]) -> None:
+        """Append one JSON message on `topic` (a key of SCHEMAS)."""
+        if topic not in self._channels:
+            raise KeyError(f"unknown MCAP topic {topic!r}; known: {sorted(self._channels)}")
+        now = time.time_ns()
+        self._sequence += 1
+        data = json.dumps(message, separators=(",", ":"), allow_nan=True).encode()
+        self._writer.add_message(self._channels[topic], log_time=now, publish_time=now, sequence=self._sequence, data=data)
+
+    def flush(self) -> None:
+        """End the open chunk and sync it to disk (once per round)."""
+        self._writer.flush()
+        self._file.flush()
+        os.fsync(self._file.fileno())
+
+    def close(self) -> None:
+        if not self._file.closed:
+            self._writer.finish()
+            self._file.close()
+
+    def __enter__(self) -> RoundLog:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def read_log(path: str | Path) -> dict[str, list[dict[str, Any]]]:
+    """All messages of a round log by topic, in write order. A torn file (killed run) yields every complete
+    chunk; the result's key "__torn__" is [{}] when the tail was cut off."""
+    out: dict[str, list[dict[str, Any]]] = {topic: [] for topic in SCHEMAS}
+    with Path(path).open("rb") as f:
+        reader = NonSeekingReader(f, validate_crcs=True)
+        try:
+            for _, channel, message in reader.iter_messages(log_time_order=False):
+                out.setdefault(channel.topic, []).append(json.loads(message.data))
+        except McapError:
+            out["__torn__"] = [{}]
+    return out
+
+
+def read_metadata(path: str | Path) -> dict[str, str]:
+    """The "run" metadata record (empty when absent or torn before it)."""
+    with Path(path).open("rb") as f:
+        reader = NonSeekingReader(f, validate_crcs=True)
+        try:
+            for record in reader.iter_metadata():
+                if record.name == "run":
+                    return dict(record.metadata)
+        except McapError:
+            pass
+    return {}
