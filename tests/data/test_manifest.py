@@ -1,0 +1,123 @@
+"""The partition manifest: build, JSON round trip, and DataError on bad or partial files."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from fltp_flower.data.complexity import FEATURE_NAMES, NormConstants, complexity, rank_edges, ranks, strata
+from fltp_flower.data.errors import DataError
+from fltp_flower.data.manifest import DataSource, build_manifest, read_manifest, write_manifest
+
+SOURCE = DataSource(root="/data/synth", kind="synthetic", preset="tiny", seed=7)
+
+
+def scored_meta(n: int = 1200, seed: int = 0) -> pd.DataFrame:
+    """A metadata table scored like `score_corpus` from random raw features (train constants)."""
+    rng = np.random.default_rng(seed)
+    features = np.stack(
+        [rng.integers(0, 3, n), rng.uniform(0, 15, n), rng.uniform(0, 100, n), rng.integers(2, 60, n)], axis=1
+    ).astype(float)
+    split = np.where(rng.random(n) < 0.2, "val", "train")
+    consts = NormConstants.from_features(features[split == "train"])
+    kappa = complexity(features, consts)
+    rank = ranks(kappa, rank_edges(kappa[split == "train"]))
+    meta = pd.DataFrame(
+        {"seq_id": [f"q{i}" for i in range(n)], "city": rng.choice(["PIT", "MIA"], n), "split": split}
+    )
+    for name, column in zip(FEATURE_NAMES, features.T):
+        meta[name] = column
+    return meta.assign(kappa=kappa, rank=rank, stratum=strata(rank), source="")
+
+
+META = scored_meta()
+
+
+def test_build_manifest_contents() -> None:
+    m = build_manifest(META, num_clients=6, alpha=0.5, seed=3, val_size=90, source=SOURCE)
+    train = META[META["split"] == "train"]
+    assert sorted(m.train_ids) == sorted(train["seq_id"])
+    city_of = META.set_index("seq_id")["city"]
+    assert all(city_of.loc[ids].eq(m.client_city[c]).all() for c, ids in m.clients.items())
+    assert {k: len(v) for k, v in m.validation.items()} == {"E": 30, "M": 30, "H": 30}
+    assert set(m.validation_ids) <= set(META.loc[META["split"] == "val", "seq_id"])
+    # without a mixture the federated min/max of the clients' scenes reproduce the manifest's constants
+    features = META.set_index("seq_id")[list(FEATURE_NAMES)]
+    per_client = [NormConstants.from_features(features.loc[ids].to_numpy()) for ids in m.clients.values()]
+    assert NormConstants.combine(per_client) == m.norm
+    assert m == build_manifest(META, num_clients=6, alpha=0.5, seed=3, val_size=90, source=SOURCE)
+
+
+def test_build_manifest_with_mixture() -> None:
+    m = build_manifest(META, 4, None, seed=1, val_size=30, mixture=(0.5, 0.5, 0.0), source=SOURCE)
+    stratum_of = META.set_index("seq_id")["stratum"]
+    counts = stratum_of.loc[m.train_ids].value_counts()
+    assert "E" not in counts and abs(counts["H"] - counts["M"]) <= 1
+    assert m.mixture == (0.5, 0.5, 0.0)
+
+
+def test_manifest_round_trip(tmp_path: Path) -> None:
+    m = build_manifest(META, 5, 0.1, seed=2, val_size=60, mixture=(0.25, 0.0, 0.75), source=SOURCE)
+    path = tmp_path / "nested" / "manifest.json"
+    write_manifest(m, path)
+    back = read_manifest(path)
+    assert back == m
+    assert back.clients == m.clients and back.client_city == m.client_city and back.norm == m.norm
+    np.testing.assert_array_equal(back.rank_edges, m.rank_edges)
+    assert back.source == SOURCE and back.alpha == 0.1 and back.min_size == 2
+    assert [p.name for p in path.parent.iterdir()] == ["manifest.json"]
+
+
+def _good_dict() -> dict:
+    return build_manifest(META, 3, None, seed=0, val_size=30, source=SOURCE).to_dict()
+
+
+def _corrupt(edit) -> dict:
+    data = _good_dict()
+    edit(data)
+    return data
+
+
+BAD_MANIFESTS = {
+    "missing key": lambda d: d.pop("norm"),
+    "wrong version": lambda d: d.update(version=99),
+    "seed not int": lambda d: d.update(seed="3"),
+    "bool num_clients": lambda d: d.update(num_clients=True),
+    "negative alpha": lambda d: d.update(alpha=-1.0),
+    "bad source kind": lambda d: d["source"].update(kind="kitti"),
+    "short rank edges": lambda d: d.update(rank_edges=d["rank_edges"][:5]),
+    "descending edges": lambda d: d.update(rank_edges=d["rank_edges"][::-1]),
+    "client ids not 0..C-1": lambda d: d["clients"].update({"7": d["clients"].pop("2")}),
+    "non-integer client id": lambda d: d["clients"].update({"x": []}),
+    "seq ids not strings": lambda d: d["clients"]["0"].append(5),
+    "overlapping clients": lambda d: d["clients"]["1"].append(d["clients"]["0"][0]),
+    "validation overlaps training": lambda d: d["validation"]["E"].append(d["clients"]["0"][0]),
+    "validation strata": lambda d: d["validation"].pop("H"),
+    "client_city mismatch": lambda d: d["client_city"].pop("0"),
+    "bad norm": lambda d: d["norm"].update(fmin=[0, 0]),
+    "bad mixture": lambda d: d.update(mixture=[0.5, 0.5]),
+}
+
+
+@pytest.mark.parametrize("problem", sorted(BAD_MANIFESTS))
+def test_bad_manifest_raises_data_error(tmp_path: Path, problem: str) -> None:
+    path = tmp_path / "m.json"
+    path.write_text(json.dumps(_corrupt(BAD_MANIFESTS[problem])))
+    with pytest.raises(DataError, match="m.json"):
+        read_manifest(path)
+
+
+def test_unreadable_manifest_files(tmp_path: Path) -> None:
+    good = json.dumps(_good_dict())
+    for name, text in (("partial.json", good[: len(good) // 2]), ("list.json", "[1, 2]"), ("empty.json", "")):
+        (tmp_path / name).write_text(text)
+        with pytest.raises(DataError, match=name):
+            read_manifest(tmp_path / name)
+    with pytest.raises(DataError, match="absent.json"):
+        read_manifest(tmp_path / "absent.json")
+    (tmp_path / "ok.json").write_text(good)
+    assert read_manifest(tmp_path / "ok.json").to_dict() == json.loads(good)
