@@ -1,0 +1,118 @@
+"""Centralized training (the paper's "Centralized" and "Client 0 w/o FL" rows): cosine schedule, per-epoch
+validation, atomic checkpoints with resume, a metrics CSV."""
+
+from __future__ import annotations
+
+import csv
+import os
+import tempfile
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from fltp_flower.models.registry import ModelFamily
+from fltp_flower.training import evaluate, make_optimizer, run_epoch
+
+
+@dataclass(frozen=True)
+class CentralConfig:
+    epochs: int = 8
+    batch_size: int = 32
+    lr: float = 5e-4
+    weight_decay: float = 1e-4
+    dropout: float = 0.1
+    seed: int = 0
+    t_max: int = 0  # cosine period in epochs; 0 = `epochs` (the official uses T_max = 64 = max_epochs)
+
+
+def save_atomic(obj: object, path: Path) -> None:
+    """torch.save to a temp file in the same directory, then rename: never a half-written checkpoint."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    os.close(fd)
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _append_row(path: Path, row: dict[str, float]) -> None:
+    new = not path.exists()
+    with path.open("a", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(row))
+        if new:
+            writer.writeheader()
+        writer.writerow(row)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def train_central(
+    family: ModelFamily,
+    train_samples: Sequence[dict],
+    val_samples: Sequence[dict],
+    val_strata: Sequence[str] | None,
+    cfg: CentralConfig,
+    out_dir: Path,
+    resume: bool = False,
+    progress: bool = True,
+) -> dict[str, float]:
+    """Train `family` on all `train_samples`; validate every epoch; write `out_dir/{last,best}.pt` and
+    `out_dir/metrics.csv`. With `resume`, continue from `out_dir/last.pt` (model, optimiser, schedule, epoch).
+    Returns the last epoch's validation metrics."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)
+    model = family.build(dropout=cfg.dropout)
+    optimizer = make_optimizer(model, cfg.lr, cfg.weight_decay)
+    scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=cfg.t_max or cfg.epochs, eta_min=0.0)
+    start_epoch, best = 0, float("inf")
+    last_path, metrics_path = out_dir / "last.pt", out_dir / "metrics.csv"
+    if resume and last_path.exists():
+        state = torch.load(last_path, weights_only=False)
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        start_epoch, best = state["epoch"] + 1, state["best_minFDE"]
+        torch.set_rng_state(state["torch_rng"])
+    elif metrics_path.exists():
+        metrics_path.unlink()
+    metrics: dict[str, float] = {}
+    for epoch in range(start_epoch, cfg.epochs):
+        bar = tqdm(total=len(train_samples), desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not progress)
+        loss, _ = run_epoch(family, model, optimizer, train_samples, cfg.batch_size, cfg.seed + epoch, progress=bar)
+        bar.close()
+        scheduler.step()
+        metrics = evaluate(family, model, val_samples, cfg.batch_size, val_strata)
+        row = {"epoch": epoch + 1, "lr": scheduler.get_last_lr()[0], "train_loss": loss, **metrics}
+        _append_row(metrics_path, row)
+        if progress:
+            print(f"epoch {epoch + 1}: loss {loss:.3f} minADE {metrics['minADE']:.3f} minFDE {metrics['minFDE']:.3f}")
+        state = {
+            "model": model.state_dict(),
+            "optimizer": optimizer.state_dict(),
+            "scheduler": scheduler.state_dict(),
+            "epoch": epoch,
+            "best_minFDE": min(best, metrics["minFDE"]),
+            "torch_rng": torch.get_rng_state(),
+            "model_name": family.name,
+            "config": asdict(cfg),
+        }
+        save_atomic(state, last_path)
+        if metrics["minFDE"] < best:
+            best = metrics["minFDE"]
+            save_atomic({"model": model.state_dict(), "model_name": family.name, "epoch": epoch}, out_dir / "best.pt")
+    return metrics
+
+
+def load_checkpoint(path: Path, family_of: object) -> tuple[ModelFamily, torch.nn.Module]:
+    """A model from a `last.pt`/`best.pt` written here; `family_of(name)` gives its ModelFamily."""
+    state = torch.load(path, weights_only=False)
+    family = family_of(state["model_name"])  # type: ignore[operator]
+    model = family.build(dropout=0.0)
+    model.load_state_dict(state["model"])
+    return family, model

@@ -1,0 +1,97 @@
+"""fltp-flower ClientApp: a vehicle that trains the forecaster on its own scenes and answers selection queries.
+
+Handlers: `train`, `evaluate`, `query.describe` (raw complexity-feature min/max), `query.complexity` (κ̄_c under
+the global constants), `query.values` (NLL / AU / loss under the sent weights). Only weights and scalars leave.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from flwr.app import ArrayRecord, ConfigRecord, Context, Message, MetricRecord, RecordDict
+from flwr.clientapp import ClientApp
+
+from fltp_flower import protocol as P
+from fltp_flower.clientapp.data import ClientData, limit_threads, load_client_data
+from fltp_flower.config import RunConfig
+from fltp_flower.data.complexity import NormConstants, complexity
+from fltp_flower.training import TrainConfig, evaluate, selection_values, train_local
+
+app = ClientApp()
+
+
+def _setup(context: Context) -> tuple[RunConfig, ClientData]:
+    limit_threads()
+    cfg = RunConfig.from_flower(dict(context.run_config))
+    return cfg, load_client_data(dict(context.node_config), cfg)
+
+
+def _model(data: ClientData, cfg: RunConfig, msg: Message) -> torch.nn.Module:
+    model = data.family.build(dropout=cfg.dropout)
+    model.load_state_dict(msg.content["arrays"].to_torch_state_dict())
+    return model
+
+
+def _reply(msg: Message, metrics: dict[str, int | float | list[float]], **records: object) -> Message:
+    content = RecordDict({"metrics": MetricRecord(metrics), **records})  # type: ignore[arg-type]
+    return Message(content, reply_to=msg)
+
+
+def client_seed(seed: int, server_round: int, client_id: int) -> int:
+    """The local-training seed of a client in a round: a pure function of (run seed, round, client id)."""
+    return int(np.random.SeedSequence([seed, server_round, client_id]).generate_state(1)[0])
+
+
+@app.query("describe")
+def describe(msg: Message, context: Context) -> Message:
+    """Client id, K_c and the per-feature min/max of the raw complexity features (no scene-level values)."""
+    _, data = _setup(context)
+    return _reply(msg, {P.CLIENT_ID: data.client_id, P.NUM_EXAMPLES: len(data.samples),
+                        P.FEATURE_MIN: [float(x) for x in data.features.min(axis=0)],
+                        P.FEATURE_MAX: [float(x) for x in data.features.max(axis=0)]},
+                  config=ConfigRecord({P.CITY: data.city}))
+
+
+@app.query("complexity")
+def mean_complexity(msg: Message, context: Context) -> Message:
+    """κ̄_c: the mean scene complexity under the server's global normalisation constants (SPEC §5)."""
+    _, data = _setup(context)
+    cfg = msg.content["config"]
+    consts = NormConstants(np.array(cfg[P.FEATURE_MIN]), np.array(cfg[P.FEATURE_MAX]), int(cfg[P.SCALE]))
+    return _reply(msg, {P.CLIENT_ID: data.client_id, P.KAPPA_MEAN: float(complexity(data.features, consts).mean())})
+
+
+@app.query("values")
+def values(msg: Message, context: Context) -> Message:
+    """The asked selection values (nll, au, loss) of the sent global model over this client's scenes."""
+    cfg, data = _setup(context)
+    keys = [k for k in str(msg.content["config"][P.KEYS]).split(",") if k]
+    got = selection_values(data.family, _model(data, cfg, msg), data.samples, cfg.batch_size)
+    unknown = set(keys) - set(got)
+    if unknown:
+        raise ValueError(f"unknown selection value(s) {sorted(unknown)}; known: {sorted(got)}")
+    return _reply(msg, {P.CLIENT_ID: data.client_id, P.NUM_EXAMPLES: len(data.samples),
+                        **{k: float(got[k]) for k in keys}})
+
+
+@app.train()
+def train(msg: Message, context: Context) -> Message:
+    """ClientUpdate: E local epochs of AdamW from the global weights; returns weights + scalars."""
+    cfg, data = _setup(context)
+    model = _model(data, cfg, msg)
+    config = msg.content["config"]
+    seed = client_seed(int(config[P.SEED]), int(config[P.SERVER_ROUND]), data.client_id)
+    result = train_local(data.family, model, data.samples,
+                         TrainConfig(cfg.local_epochs, cfg.batch_size, cfg.lr, cfg.weight_decay), seed)
+    return _reply(msg, {P.CLIENT_ID: data.client_id, P.NUM_EXAMPLES: result.num_examples,
+                        P.LOSS: float(result.loss), P.DURATION: float(result.duration_s)},
+                  arrays=ArrayRecord(model.state_dict()))
+
+
+@app.evaluate()
+def local_evaluate(msg: Message, context: Context) -> Message:
+    """Metrics of the sent model on this client's own scenes."""
+    cfg, data = _setup(context)
+    metrics = evaluate(data.family, _model(data, cfg, msg), data.samples, cfg.batch_size)
+    return _reply(msg, {P.CLIENT_ID: data.client_id, P.NUM_EXAMPLES: len(data.samples),
+                        **{k: float(v) for k, v in metrics.items() if "/" not in k}})

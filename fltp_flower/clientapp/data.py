@@ -1,0 +1,101 @@
+"""Which scenes a ClientApp owns, loaded once per process.
+
+Simulation: `node_config = {"partition-id": i, "num-partitions": C}` -> client i of the manifest built from
+the run config (the same one the ServerApp builds). Deployment: `--node-config` gives either
+`partition-id` (+ `num-partitions`, optionally `manifest="<path>"`) or `data-dir="<Argoverse-format root>"`
+with `client-id=<int>` for a vehicle's own scenes (its `train` split is its training data).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from fltp_flower.config import RunConfig
+from fltp_flower.corpus import Corpus, cached_corpus, ensure_manifest, open_corpus, samples
+from fltp_flower.data.complexity import features_table
+from fltp_flower.data.dataset import read_scene
+from fltp_flower.data.errors import DataError
+from fltp_flower.data.manifest import read_manifest
+from fltp_flower.models.registry import ModelFamily, model_family
+
+
+@dataclass
+class ClientData:
+    """A client's training samples and the raw complexity features (S, 4) of its scenes."""
+
+    client_id: int
+    city: str
+    samples: list[dict]
+    features: np.ndarray
+    family: ModelFamily
+
+
+_LOADED: dict[tuple, ClientData] = {}
+
+
+def _partition_scenes(corpus: Corpus, seq_ids: list[str]) -> list[Any]:
+    md = None if corpus.map_dir is None else str(corpus.map_dir)
+    return [read_scene(corpus.scene_path(s, "train"), md) for s in seq_ids]
+
+
+def load_client_data(node_config: dict[str, Any], cfg: RunConfig) -> ClientData:
+    """The ClientData of this node (cached per process by node config and data settings)."""
+    key = (tuple(sorted(node_config.items())), cfg.data, cfg.manifest, cfg.alpha, cfg.seed, cfg.val_size, cfg.model)
+    if key in _LOADED:
+        return _LOADED[key]
+    family = model_family(cfg.model)
+    if "data-dir" in node_config:
+        corpus = open_corpus(str(node_config["data-dir"]))
+        cid = int(node_config.get("client-id", node_config.get("partition-id", 0)))
+        paths = corpus.split_files("train")
+        if not paths:
+            raise DataError(corpus.root / "train" / "data", "no scene files in this client's data directory")
+        seq_ids = [p.stem for p in paths]
+    else:
+        if "partition-id" not in node_config:
+            raise ValueError("node config needs partition-id (simulation/manifest) or data-dir (own data)")
+        cid = int(node_config["partition-id"])
+        if cfg.manifest:
+            manifest = read_manifest(cfg.manifest)
+            corpus = open_corpus(manifest.source.root)
+        else:
+            corpus = cached_corpus(cfg.data)
+            manifest = ensure_manifest(corpus, int(node_config["num-partitions"]), cfg.alpha, cfg.seed, cfg.val_size)
+        if cid not in manifest.clients:
+            raise ValueError(f"partition {cid} is not in the manifest (clients 0..{manifest.num_clients - 1})")
+        seq_ids = list(manifest.clients[cid])
+    scenes = _partition_scenes(corpus, seq_ids)
+    data = ClientData(
+        client_id=cid,
+        city=scenes[0].city if scenes else "",
+        samples=samples(corpus, family, seq_ids, "train"),
+        features=features_table(scenes),
+        family=family,
+    )
+    if not data.samples:
+        raise DataError(corpus.root, f"client {cid} has no usable scenes")
+    _LOADED[key] = data
+    return data
+
+
+def limit_threads() -> int:
+    """Limit torch to the CPUs this ClientApp was given (Ray's assignment, else OMP_NUM_THREADS, else 1)."""
+    import torch
+
+    n = 0
+    try:
+        import ray
+
+        if ray.is_initialized():
+            n = int(ray.get_runtime_context().get_assigned_resources().get("CPU", 0))
+    except Exception:  # noqa: BLE001 - not inside a Ray actor
+        n = 0
+    n = n or int(os.environ.get("OMP_NUM_THREADS", "0") or 0) or 1
+    if torch.get_num_threads() != n:
+        torch.set_num_threads(n)
+    return n
+

@@ -1,0 +1,57 @@
+"""Where data and outputs live, and the typed run config parsed once from Flower's `context.run_config`."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+
+def data_home() -> Path:
+    """Root for generated data, caches and manifests: $FLTP_DATA_HOME or ~/.cache/fltp-flower."""
+    return Path(os.environ.get("FLTP_DATA_HOME", Path.home() / ".cache" / "fltp-flower")).expanduser()
+
+
+def runs_home() -> Path:
+    """Default parent of run outputs: $FLTP_RUNS_HOME or ~/fltp-runs (never inside the app folder)."""
+    return Path(os.environ.get("FLTP_RUNS_HOME", Path.home() / "fltp-runs")).expanduser()
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """The app's `[tool.flwr.app.config]` keys (kebab-case there, snake_case here)."""
+
+    strategy: str = "fltp-dr"
+    model: str = "hivt-64"
+    num_server_rounds: int = 3
+    f1: float = 0.5
+    f2: float = 1.0
+    nu: int = 0
+    local_epochs: int = 1
+    batch_size: int = 16
+    lr: float = 5e-4
+    weight_decay: float = 1e-4
+    dropout: float = 0.1
+    seed: int = 0
+    data: str = "synthetic:default"  # "synthetic:<preset>" or an Argoverse-format root directory
+    manifest: str = ""  # explicit manifest path; "" = build (once) from data, alpha, seed
+    alpha: float = 0.5  # Dirichlet concentration; <= 0 means IID
+    val_size: int = 60
+    eval_interval: int = 1
+    output_dir: str = ""  # "" = <runs_home>/<run id>
+    round_timeout: float = 600.0
+    max_staleness: int = 0  # FLTP-DR: reuse a client's loss for up to this many rounds (0 = query all)
+
+    @classmethod
+    def from_flower(cls, run_config: dict[str, Any]) -> RunConfig:
+        """Parse `context.run_config`; unknown keys are an error that lists the known ones."""
+        known = {f.name: f for f in fields(cls)}
+        values: dict[str, Any] = {}
+        for key, value in run_config.items():
+            name = key.replace("-", "_")
+            if name not in known:
+                raise ValueError(f"unknown run-config key {key!r}; known: {sorted(k.replace('_', '-') for k in known)}")
+            kind = type(getattr(cls, name))
+            values[name] = kind(value)
+        return cls(**values)

@@ -1,0 +1,154 @@
+"""A data source end to end: the dataset root, its per-scene metadata, partition manifests and feature samples.
+
+`open_corpus("synthetic:default")` generates the built-in city on first use; any other string is an
+Argoverse-format root (`<root>/{train,val}/data/*.csv`, optional `<root>/map_files/*.xml`). Derived files
+(metadata parquet, manifests, feature cache) live in a work folder under `data_home()`, never next to the data,
+and are built once under a file lock so that concurrent ClientApps share them safely.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import functools
+import hashlib
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+import pandas as pd
+
+from fltp_flower.config import data_home
+from fltp_flower.data.complexity import read_metadata, score_corpus, write_metadata
+from fltp_flower.data.dataset import feature_cache, prepare_samples, read_scene
+from fltp_flower.data.errors import DataError
+from fltp_flower.data.manifest import DataSource, Manifest, build_manifest, read_manifest, write_manifest
+from fltp_flower.models.registry import ModelFamily
+
+BUILTIN = "synthetic:"
+SPLITS = ("train", "val")
+
+
+@contextmanager
+def file_lock(path: Path) -> Iterator[None]:
+    """An exclusive advisory lock held for the body (POSIX flock on `path`)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("a+b") as handle:
+        fcntl.flock(handle.fileno(), fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle.fileno(), fcntl.LOCK_UN)
+
+
+@dataclass(frozen=True)
+class Corpus:
+    """A dataset root and where its derived files go."""
+
+    root: Path
+    source: DataSource
+    work: Path
+
+    @property
+    def map_dir(self) -> Path | None:
+        d = self.root / "map_files"
+        return d if d.is_dir() and any(d.glob("*_vector_map.xml")) else None
+
+    def scene_path(self, seq_id: str, split: str) -> Path:
+        return self.root / split / "data" / f"{seq_id}.csv"
+
+    def split_files(self, split: str) -> list[Path]:
+        from fltp_flower.data.argoverse_v1 import iter_sequence_files
+
+        folder = self.root / split / "data"
+        return iter_sequence_files(self.root, split) if folder.is_dir() else []
+
+
+def open_corpus(data: str, progress: bool = False) -> Corpus:
+    """The corpus named by a run config's `data` value ("synthetic:<preset>[:<seed>]" or a directory)."""
+    if data.startswith(BUILTIN):
+        from fltp_flower.data.synthetic import generate_dataset, get_preset, read_info
+
+        preset, _, seed_text = data[len(BUILTIN):].partition(":")
+        get_preset(preset)  # clear error for an unknown preset
+        seed = int(seed_text or 0)
+        root = data_home() / f"synthetic-{preset}-seed{seed}"
+        if read_info(root) is None:
+            with file_lock(data_home() / f".synthetic-{preset}-seed{seed}.lock"):
+                if read_info(root) is None:
+                    generate_dataset(root, preset, seed=seed, progress=progress)
+        return Corpus(root, DataSource(str(root), "synthetic", preset, seed), root / "fltp")
+    root = Path(data).expanduser().resolve()
+    if not (root / "train" / "data").is_dir():
+        raise DataError(root, "not an Argoverse-format dataset root (expected <root>/train/data/*.csv)")
+    digest = hashlib.sha1(str(root).encode()).hexdigest()[:10]
+    return Corpus(root, DataSource(str(root), "argoverse-v1"), data_home() / "work" / f"{root.name}-{digest}")
+
+
+def _scenes(corpus: Corpus, failures: list[tuple[str, str]]) -> Iterator:
+    md = None if corpus.map_dir is None else str(corpus.map_dir)
+    for split in SPLITS:
+        for path in corpus.split_files(split):
+            try:
+                yield split, read_scene(path, md)
+            except DataError as exc:
+                failures.append((str(path), exc.problem))
+
+
+def metadata(corpus: Corpus, strict: bool = False) -> pd.DataFrame:
+    """The per-scene metadata table (features, κ, ρ, stratum), built once. Bad files are skipped and listed
+    in `<work>/ingest-report.txt` (DataError instead when `strict`)."""
+    path = corpus.work / "metadata.parquet"
+    with file_lock(corpus.work / ".metadata.lock"):
+        if path.exists():
+            return read_metadata(path)
+        failures: list[tuple[str, str]] = []
+        split_of: dict[str, str] = {}
+
+        def scenes() -> Iterator:
+            for split, scene in _scenes(corpus, failures):
+                split_of[scene.seq_id] = split
+                yield scene
+
+        meta = score_corpus(scenes(), lambda s: split_of[s.seq_id])
+        report = corpus.work / "ingest-report.txt"
+        report.write_text("".join(f"{p}: {why}\n" for p, why in failures) or "no bad files\n")
+        if failures and strict:
+            raise DataError(corpus.root, f"{len(failures)} bad file(s); see {report}")
+        write_metadata(meta, path)
+        return meta
+
+
+def manifest_path(corpus: Corpus, num_clients: int, alpha: float, seed: int, val_size: int) -> Path:
+    tag = "iid" if alpha <= 0 else f"a{alpha:g}"
+    return corpus.work / "manifests" / f"c{num_clients}-{tag}-s{seed}-v{val_size}.json"
+
+
+def ensure_manifest(corpus: Corpus, num_clients: int, alpha: float, seed: int, val_size: int) -> Manifest:
+    """The manifest for these settings, partitioned once and then read back (alpha <= 0: IID)."""
+    path = manifest_path(corpus, num_clients, alpha, seed, val_size)
+    with file_lock(path.with_suffix(".lock")):
+        if not path.exists():
+            meta = metadata(corpus)
+            manifest = build_manifest(meta, num_clients, None if alpha <= 0 else alpha, seed, val_size,
+                                      source=corpus.source)
+            write_manifest(manifest, path)
+    return read_manifest(path)
+
+
+def samples(corpus: Corpus, family: ModelFamily, seq_ids: Sequence[str], split: str,
+            progress: bool = False) -> list[dict]:
+    """Feature samples of `seq_ids` (in order) through the on-disk cache; bad files are left out with a
+    warning naming them."""
+    featurize = family.featurize
+    md = corpus.map_dir
+    cache = feature_cache(corpus.work / "cache", featurize, md, kind=family.name.split("-")[0],
+                          version=family.feature_version)
+    paths = [corpus.scene_path(s, split) for s in seq_ids]
+    return prepare_samples(paths, map_dir=md, featurize=featurize, cache=cache, progress=progress, strict=False)
+
+
+@functools.lru_cache(maxsize=8)
+def cached_corpus(data: str) -> Corpus:
+    """`open_corpus` once per process (ClientApps in one Ray actor share it)."""
+    return open_corpus(data)

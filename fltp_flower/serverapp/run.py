@@ -1,0 +1,103 @@
+"""Server-side pieces of a run: the selector from the run config, the validation set, the per-round hook
+(central evaluation, round log, checkpoints)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from flwr.app import ArrayRecord
+
+from fltp_flower.central import save_atomic
+from fltp_flower.config import RunConfig
+from fltp_flower.corpus import Corpus, ensure_manifest, open_corpus, samples
+from fltp_flower.data.manifest import Manifest, read_manifest
+from fltp_flower.models.registry import ModelFamily, model_family
+from fltp_flower.recording.mcap_log import RoundLog
+from fltp_flower.strategies.selectors import BaseSelector, make_selector
+from fltp_flower.training import evaluate
+
+# Which constructor parameters each selector takes from the run config.
+_PARAMS: dict[str, tuple[str, ...]] = {
+    "fltp": (), "random": (), "fltp-nll": ("f2",), "fltp-au": ("f2",), "fltp-dr": ("nu", "max_staleness"),
+    "fltp-dr-prob": ("nu", "max_staleness"), "high-loss": ("max_staleness",), "high-rank-random": ("nu",),
+    "power-of-choice": ("d",), "oort": (),
+}
+
+
+def build_selector(cfg: RunConfig, num_clients: int) -> BaseSelector:
+    """The policy named by `cfg.strategy`, with k1 = max(1, ⌊f1·C⌋) (and k2 from f2 where it is used)."""
+    if cfg.strategy not in _PARAMS:
+        raise ValueError(f"unknown strategy {cfg.strategy!r}; choose one of {sorted(_PARAMS)}")
+    wanted = _PARAMS[cfg.strategy]
+    params: dict[str, Any] = {}
+    if "nu" in wanted:
+        params["nu"] = cfg.nu
+    if "max_staleness" in wanted and cfg.max_staleness > 0:
+        params["max_staleness"] = cfg.max_staleness
+    if "d" in wanted:
+        params["d"] = max(1, math.floor(cfg.f2 * num_clients + 1e-9))
+    return make_selector(cfg.strategy, num_clients=num_clients, f1=cfg.f1,
+                         f2=cfg.f2 if "f2" in wanted else None, **params)
+
+
+@dataclass
+class RunState:
+    """What the server holds for a run: config, data, model family, best score so far."""
+
+    cfg: RunConfig
+    corpus: Corpus
+    manifest: Manifest
+    family: ModelFamily
+    best_minfde: float = math.inf
+
+    @classmethod
+    def create(cls, cfg: RunConfig, num_clients: int) -> RunState:
+        if cfg.manifest:
+            manifest = read_manifest(cfg.manifest)
+            corpus = open_corpus(manifest.source.root)
+        else:
+            corpus = open_corpus(cfg.data, progress=True)
+            manifest = ensure_manifest(corpus, num_clients, cfg.alpha, cfg.seed, cfg.val_size)
+        return cls(cfg, corpus, manifest, model_family(cfg.model))
+
+
+def evaluation_set(state: RunState) -> tuple[list[dict], list[str]]:
+    """The fixed mixed validation samples and their strata (E/M/H), in a fixed order."""
+    ids, strata = [], []
+    for stratum in ("E", "M", "H"):
+        for seq_id in state.manifest.validation.get(stratum, []):
+            ids.append(seq_id)
+            strata.append(stratum)
+    got = samples(state.corpus, state.family, ids, "val")
+    kept = {s["seq_id"] for s in got} if got and "seq_id" in got[0] else set(ids)
+    return got, [s for i, s in zip(ids, strata) if i in kept]
+
+
+def save_round(server_round: int, arrays: ArrayRecord, strategy: Any, state: RunState,
+               val: tuple[list[dict], list[str]], round_log: RoundLog, out: Path) -> None:
+    """After a round: central evaluation (every eval-interval rounds and the last), best/last checkpoints
+    with the strategy's state (atomic), and a flushed round log."""
+    cfg = state.cfg
+    last = server_round == cfg.num_server_rounds
+    if server_round == 0 or server_round % max(cfg.eval_interval, 1) == 0 or last:
+        model = state.family.build(dropout=0.0)
+        model.load_state_dict(arrays.to_torch_state_dict())
+        metrics = evaluate(state.family, model, val[0], cfg.batch_size, val[1])
+        round_log.log("/fl/round/eval", {"round": server_round, "metrics": metrics})
+        print(f"[fltp] round {server_round}: " + " ".join(
+            f"{k}={metrics[k]:.3f}" for k in ("minADE", "minFDE", "MR", "NLL")), flush=True)
+        if server_round > 0 and metrics["minFDE"] < state.best_minfde:
+            state.best_minfde = metrics["minFDE"]
+            save_atomic({"model": model.state_dict(), "model_name": cfg.model, "round": server_round},
+                        out / "best_model.pt")
+    save_atomic({"round": server_round, "arrays": arrays.to_torch_state_dict(), "strategy": strategy.state_dict(),
+                 "best_minFDE": state.best_minfde}, out / "checkpoint.pt")
+    round_log.flush()
+
+
+def load_checkpoint(path: Path) -> dict[str, Any]:
+    return torch.load(path, weights_only=False)
