@@ -1,0 +1,67 @@
+"""`flwr run .` end to end on the built-in synthetic city: the MCAP round log must show exactly what the
+selectors decide, given the values the clients reported."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from fltp_flower.models.hivt import HiVT
+from fltp_flower.recording.mcap_log import read_log, read_metadata
+
+pytestmark = pytest.mark.slow
+COMMON = {"data": "synthetic:tiny", "val-size": 18, "batch-size": 16, "num-server-rounds": 2}
+
+
+def _by_round(log: dict, topic: str) -> dict[int, dict]:
+    return {m["round"]: m for m in log[topic]}
+
+
+def test_fltp_dr_selects_by_complexity_then_loss(flower) -> None:
+    out, text = flower.run(3, strategy="fltp-dr", f1=0.67, nu=1, **COMMON)
+    assert "outputs in" in text
+    log = read_log(out / "rounds.mcap")
+    assert "__torn__" not in log
+    assert read_metadata(out / "rounds.mcap")["strategy"] == "fltp-dr"
+    clients = {c["id"]: c for c in log["/fl/clients"][0]["clients"]}
+    assert sorted(clients) == [0, 1, 2]
+    assert all(c["num_examples"] > 0 and math.isfinite(c["kappa_mean"]) for c in clients.values())
+    top_kappa = max(clients, key=lambda c: (clients[c]["kappa_mean"], -c))
+    candidates, selection = _by_round(log, "/fl/round/candidates"), _by_round(log, "/fl/round/selection")
+    train = _by_round(log, "/fl/round/train")
+    for r in (1, 2):
+        rules = {x["id"]: x["rule"] for x in selection[r]["rules"]}
+        assert len(rules) == 2 and rules[top_kappa] == "top-complexity"
+        loss = {v["id"]: v["loss"] for v in candidates[r]["values"] if "loss" in v}
+        assert sorted(loss) == [0, 1, 2]  # DR asks every client for its loss each round
+        rest = max((c for c in loss if c != top_kappa), key=lambda c: (loss[c], -c))
+        assert rules[rest] == "top-loss"
+        assert sorted(x["id"] for x in train[r]["clients"]) == sorted(rules)
+        assert all(x["num_examples"] == clients[x["id"]]["num_examples"] for x in train[r]["clients"])
+    evals = _by_round(log, "/fl/round/eval")
+    assert sorted(evals) == [0, 1, 2]
+    for m in evals.values():
+        assert all(math.isfinite(m["metrics"][k]) for k in ("minADE", "minFDE", "MR", "NLL", "brierMinFDE"))
+        assert {"minADE/E", "minADE/M", "minADE/H"} <= set(m["metrics"])
+    assert not log["/fl/round/failures"]
+    final = torch.load(out / "final_model.pt")
+    model = HiVT.from_preset("hivt-64")
+    model.load_state_dict(final)  # the aggregated global model is a valid HiVT-64
+    assert not all(torch.equal(a, b) for a, b in zip(final.values(), HiVT.from_preset("hivt-64").state_dict().values()))
+    assert (out / "best_model.pt").exists() and (out / "checkpoint.pt").exists()
+
+
+def test_fltp_nll_queries_a_pool_and_takes_the_top_nll(flower) -> None:
+    out, _ = flower.run(3, strategy="fltp-nll", f1=0.34, f2=0.67, **COMMON)
+    log = read_log(out / "rounds.mcap")
+    candidates, selection = _by_round(log, "/fl/round/candidates"), _by_round(log, "/fl/round/selection")
+    assert candidates[1]["queried"] == []  # round 1: uniform, no values yet
+    assert [x["rule"] for x in selection[1]["rules"]] == ["uniform"]
+    queried = candidates[2]["queried"]
+    assert len(queried) == 2
+    nll = {v["id"]: v["nll"] for v in candidates[2]["values"] if "nll" in v}
+    assert sorted(nll) == sorted(queried)
+    best = max(nll, key=lambda c: (nll[c], -c))
+    assert selection[2]["selected"] == [best] and selection[2]["rules"][0]["rule"] == "top-nll"

@@ -1,0 +1,57 @@
+"""Sample-weighted FedAvg over the selected clients and update validation (SPEC §3)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fltp_flower.strategies.aggregate import fedavg, validate_update
+
+REF = {"w": np.zeros((2, 2), np.float32), "b": np.zeros(3, np.float32), "steps": np.array([7], np.int64)}
+
+
+def test_fedavg_weights_by_examples_and_keeps_integer_buffers() -> None:
+    a = {"w": np.ones((2, 2), np.float32), "b": np.full(3, 4.0, np.float32), "steps": np.array([1], np.int64)}
+    b = {"w": np.full((2, 2), 3.0, np.float32), "b": np.zeros(3, np.float32), "steps": np.array([2], np.int64)}
+    out = fedavg([a, b], [10, 30], REF)
+    np.testing.assert_allclose(out["w"], 0.25 * 1.0 + 0.75 * 3.0)  # K_c / K~ = 10/40, 30/40
+    np.testing.assert_allclose(out["b"], 1.0)
+    assert out["steps"].tolist() == [7] and out["steps"].dtype == np.int64  # from the global model
+    assert out["w"].dtype == np.float32
+
+
+def test_fedavg_of_one_client_is_that_client() -> None:
+    a = {"w": np.arange(4, dtype=np.float32).reshape(2, 2), "b": np.ones(3, np.float32), "steps": REF["steps"]}
+    np.testing.assert_array_equal(fedavg([a], [5], REF)["w"], a["w"])
+
+
+def test_fedavg_rejects_bad_counts() -> None:
+    with pytest.raises(ValueError):
+        fedavg([], [], REF)
+    with pytest.raises(ValueError):
+        fedavg([REF], [0], REF)
+
+
+@pytest.mark.parametrize(
+    ("change", "reason"),
+    [
+        (lambda u: u.pop("b"), "keys differ"),
+        (lambda u: u.update(extra=np.zeros(1)), "keys differ"),
+        (lambda u: u.update(w=np.zeros((2, 3), np.float32)), "shape"),
+        (lambda u: u.update(w=np.full((2, 2), np.nan, np.float32)), "non-finite"),
+        (lambda u: u.update(b=np.array([0, np.inf, 0], np.float32)), "non-finite"),
+        (lambda u: u.update(w=np.zeros((2, 2), np.int32)), "not floating"),
+    ],
+)
+def test_validate_update_rejects(change, reason: str) -> None:
+    update = {k: v.copy() for k, v in REF.items()}
+    change(update)
+    assert reason in (validate_update(update, REF) or "")
+
+
+def test_validate_update_norm_bound() -> None:
+    update = {k: v.copy() for k, v in REF.items()}
+    update["w"] = np.full((2, 2), 1.0, np.float32)  # change norm = 2
+    assert validate_update(update, REF, max_norm=3.0) is None
+    assert "exceeds the bound" in (validate_update(update, REF, max_norm=1.5) or "")
+    assert validate_update(update, REF) is None
