@@ -143,3 +143,18 @@ def read_metadata(path: str | Path) -> dict[str, str]:
         except McapError:
             pass
     return {}
+
+
+def copy_rounds(source: str | Path, target: RoundLog, upto_round: int) -> int:
+    """Re-log into `target` every message of `source` (a finished or torn log) that belongs to the run as a
+    whole or to a round <= `upto_round` (what a resumed run keeps). Returns the number of messages copied."""
+    copied = 0
+    for topic, messages in read_log(source).items():
+        if topic not in SCHEMAS:
+            continue
+        for message in messages:
+            if message.get("round", 0) <= upto_round:
+                target.log(topic, message)
+                copied += 1
+    target.flush()
+    return copied

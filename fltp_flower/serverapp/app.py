@@ -1,9 +1,13 @@
 """fltp-flower ServerApp: builds the strategy from the run config, runs the complexity protocol and the rounds,
-evaluates the global model on the fixed mixed validation set, and writes everything under one run folder."""
+evaluates the global model on the fixed mixed validation set, and writes everything under one run folder.
+
+With `resume="<run folder>"` it continues that run after its last completed round (weights, round counter,
+the strategy's state and random generator), in the same folder."""
 
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -13,49 +17,88 @@ from flwr.app import ArrayRecord, Context
 from flwr.serverapp import Grid, ServerApp
 
 from fltp_flower import __version__
+from fltp_flower.central import save_atomic
 from fltp_flower.config import RunConfig, runs_home
-from fltp_flower.recording.mcap_log import RoundLog
-from fltp_flower.serverapp.run import RunState, build_selector, evaluation_set, save_round
+from fltp_flower.recording.mcap_log import RoundLog, copy_rounds
+from fltp_flower.serverapp.run import RunState, build_selector, evaluation_set, load_checkpoint, save_round
 from fltp_flower.strategies.fltp import FLTPStrategy, TooFewClientsError
 
 app = ServerApp()
+_RESUMABLE_DIFFERENCES = {"resume", "num-server-rounds", "output-dir"}
 
 
 def output_dir(cfg: RunConfig, run_id: int) -> Path:
-    """`<output-dir>/<run-id>` (default parent: runs_home())."""
+    """`<output-dir>/<date-time>-<strategy>-<run-id>` (default parent: runs_home())."""
     parent = Path(cfg.output_dir).expanduser() if cfg.output_dir else runs_home()
     return parent / f"{time.strftime('%Y%m%d-%H%M%S')}-{cfg.strategy}-{run_id}"
+
+
+def _resume_problem(out: Path, run_config: dict) -> str | None:
+    """Why `out` cannot be resumed with `run_config` (None when it can)."""
+    if not (out / "checkpoint.pt").exists() or not (out / "config.json").exists():
+        return "it has no checkpoint.pt/config.json (not a run folder, or no round finished)"
+    saved = json.loads((out / "config.json").read_text())["run-config"]
+    changed = sorted(k for k in set(saved) | set(run_config) if k not in _RESUMABLE_DIFFERENCES
+                     and saved.get(k) != run_config.get(k))
+    return f"the run config differs in {changed}; pass the same config plus resume" if changed else None
+
+
+def _open_log(out: Path, cfg: RunConfig, run_id: int, resumed_round: int) -> RoundLog:
+    meta = {"strategy": cfg.strategy, "model": cfg.model, "seed": cfg.seed, "run-id": run_id}
+    path = out / "rounds.mcap"
+    if resumed_round < 0:
+        return RoundLog(path, metadata=meta)
+    previous = out / f"rounds.before-resume-{run_id}.mcap"
+    os.replace(path, previous)
+    log = RoundLog(path, metadata={**meta, "resumed-after-round": resumed_round})
+    copy_rounds(previous, log, resumed_round)
+    previous.unlink()
+    return log
 
 
 @app.main()
 def main(grid: Grid, context: Context) -> None:
     """Run FLTP / FLTP-NLL / FLTP-AU / FLTP-DR (or a baseline) as the run config says."""
-    cfg = RunConfig.from_flower(dict(context.run_config))
-    out = output_dir(cfg, context.run_id)
-    out.mkdir(parents=True, exist_ok=True)
-    print(f"[fltp] run {context.run_id}: outputs in {out}", flush=True)
+    run_config = dict(context.run_config)
+    cfg = RunConfig.from_flower(run_config)
+    checkpoint = None
+    if cfg.resume:
+        out = Path(cfg.resume).expanduser()
+        problem = _resume_problem(out, run_config)
+        if problem:
+            print(f"[fltp] cannot resume {out}: {problem}", flush=True)
+            return
+        checkpoint = load_checkpoint(out / "checkpoint.pt")
+        print(f"[fltp] run {context.run_id}: resuming {out} after round {checkpoint['round']}", flush=True)
+    else:
+        out = output_dir(cfg, context.run_id)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "config.json").write_text(json.dumps({"run-config": run_config}, indent=2, default=str))
+        print(f"[fltp] run {context.run_id}: outputs in {out}", flush=True)
     num_clients = len(list(grid.get_node_ids()))
     state = RunState.create(cfg, num_clients)
-    (out / "config.json").write_text(json.dumps({"run-config": dict(context.run_config),
-                                                 "num-clients": num_clients}, indent=2, default=str))
     val = evaluation_set(state)
-    with RoundLog(out / "rounds.mcap", metadata={"strategy": cfg.strategy, "model": cfg.model, "seed": cfg.seed,
-                                                 "run-id": context.run_id}) as round_log:
-        versions = {"fltp-flower": __version__, "torch": torch.__version__, "python": sys.version.split()[0]}
-        round_log.log("/fl/run", {"config": dict(context.run_config), "versions": versions, "seed": cfg.seed})
-        strategy = FLTPStrategy(
-            build_selector(cfg, num_clients), seed=cfg.seed, round_log=round_log, query_timeout=cfg.round_timeout,
-            train_config={}, min_clients=1,
-        )
-        model = state.family.build(dropout=cfg.dropout)
+    model = state.family.build(dropout=cfg.dropout)
+    arrays = ArrayRecord(model.state_dict())
+    with _open_log(out, cfg, context.run_id, -1 if checkpoint is None else checkpoint["round"]) as round_log:
+        strategy = FLTPStrategy(build_selector(cfg, num_clients), seed=cfg.seed, round_log=round_log,
+                                query_timeout=cfg.round_timeout, train_config={}, min_clients=1)
+        if checkpoint is None:
+            versions = {"fltp-flower": __version__, "torch": torch.__version__, "python": sys.version.split()[0]}
+            round_log.log("/fl/run", {"config": run_config, "versions": versions, "seed": cfg.seed})
+        else:
+            strategy.load_state_dict(checkpoint["strategy"])
+            strategy.start_round = checkpoint["round"] + 1
+            state.best_minfde = checkpoint["best_minFDE"]
+            arrays = ArrayRecord(checkpoint["arrays"])
         try:
             result = strategy.start(
-                grid, ArrayRecord(model.state_dict()), num_rounds=cfg.num_server_rounds,
-                round_end=lambda r, arrays, s: save_round(r, arrays, s, state, val, round_log, out),
+                grid, arrays, num_rounds=cfg.num_server_rounds,
+                round_end=lambda r, a, s: save_round(r, a, s, state, val, round_log, out),
             )
         except TooFewClientsError as exc:
             print(f"[fltp] stopped: {exc}. Outputs of the finished rounds are in {out}", flush=True)
             return
-    torch.save(result.arrays.to_torch_state_dict(), out / "final_model.pt")
+    save_atomic(result.arrays.to_torch_state_dict(), out / "final_model.pt")
     print(f"[fltp] finished {cfg.num_server_rounds} rounds; round log {out / 'rounds.mcap'}, "
           f"final model {out / 'final_model.pt'}, best model {out / 'best_model.pt'}", flush=True)

@@ -1,0 +1,200 @@
+"""`fltp` — data preparation, centralized training and evaluation, visualisation.
+
+    fltp data generate|ingest|score|partition|stats   (scene data, SPEC §1, §5, §6)
+    fltp train-central / fltp evaluate                (the paper's Centralized and "Client 0 w/o FL" rows)
+    fltp viz ...                                      (recordings, curves, tables; see docs/recording.md)
+The federated run itself is `flwr run .` (README).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from fltp_flower.data.errors import DataError
+from fltp_flower.data.partition import PartitionError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="FLTP on Flower: scene data, centralized training and evaluation, visualisation. "
+                  "The federated run itself is `flwr run .` (see README).")
+data_app = typer.Typer(add_completion=False, no_args_is_help=True, help="Scene data: generate, ingest, score, partition.")
+app.add_typer(data_app, name="data")
+
+DATA_HELP = "'synthetic:<tiny|default|large>[:<seed>]' or an Argoverse-format root (<root>/{train,val}/data/*.csv)"
+
+
+def _fail(message: str) -> None:
+    typer.secho(message, fg=typer.colors.RED, err=True)
+    raise typer.Exit(2)
+
+
+@data_app.command("generate")
+def generate(out: Path = typer.Option(..., help="dataset root to write"), preset: str = "default", seed: int = 0,
+             workers: int = 1) -> None:
+    """Write the synthetic city as Argoverse v1.1 files (maps, train/val CSVs)."""
+    from fltp_flower.data.synthetic import generate_dataset
+
+    info = generate_dataset(out, preset, seed=seed, workers=workers, progress=True)
+    typer.echo(f"wrote {info.total('train')} train + {info.total('val')} val scenes to {out}: {info.counts}")
+
+
+@data_app.command("ingest")
+def ingest_cmd(root: Path, split: str = "train", strict: bool = False, workers: int = 1) -> None:
+    """Read every CSV of a split (with the maps in <root>/map_files); report bad files."""
+    from fltp_flower.data.argoverse_v1 import iter_sequence_files
+    from fltp_flower.data.dataset import read_scene
+    from fltp_flower.data.ingest import ingest
+
+    map_dir = root / "map_files"
+    md = str(map_dir) if map_dir.is_dir() else None
+    report = ingest(iter_sequence_files(root, split), lambda p: read_scene(p, md), workers=workers, progress=True)
+    typer.echo(report.summary())
+    try:
+        report.raise_if_strict(strict)
+    except DataError as exc:
+        _fail(str(exc))
+
+
+@data_app.command("score")
+def score(data: str = typer.Argument(..., help=DATA_HELP)) -> None:
+    """Complexity features, κ, ranks and strata of every scene (metadata parquet, built once)."""
+    from fltp_flower.corpus import metadata, open_corpus
+
+    corpus = open_corpus(data, progress=True)
+    meta = metadata(corpus)
+    typer.echo(f"metadata: {corpus.work / 'metadata.parquet'} ({len(meta)} scenes; bad files listed in "
+               f"{corpus.work / 'ingest-report.txt'})")
+    typer.echo(meta.groupby(["city", "split", "stratum"]).size().unstack(fill_value=0).to_string())
+
+
+@data_app.command("partition")
+def partition(data: str = typer.Argument(..., help=DATA_HELP), clients: int = 10, alpha: float = 0.5,
+              seed: int = 0, val_size: int = 60, min_size: int = 2,
+              mixture: Optional[str] = typer.Option(None, help="p_H,p_M,p_E training mixture, e.g. 0.5,0.5,0"),
+              out: Optional[Path] = typer.Option(None, "-o", help="manifest path (default: in the work folder)")) -> None:
+    """Complexity-aware Dirichlet(alpha) partition (alpha <= 0: IID), written once as a manifest."""
+    from fltp_flower.corpus import manifest_path, metadata, open_corpus
+    from fltp_flower.data.manifest import build_manifest, write_manifest
+
+    corpus = open_corpus(data, progress=True)
+    mix = None if mixture is None else tuple(float(x) for x in mixture.split(","))
+    if mix is not None and len(mix) != 3:
+        _fail(f"--mixture needs three numbers p_H,p_M,p_E, got {mixture!r}")
+    manifest = build_manifest(metadata(corpus), clients, None if alpha <= 0 else alpha, seed, val_size,
+                              mixture=mix, min_size=min_size, source=corpus.source)  # type: ignore[arg-type]
+    path = out or manifest_path(corpus, clients, alpha, seed, val_size)
+    write_manifest(manifest, path)
+    typer.echo(f"manifest: {path}")
+    typer.echo(json.dumps({c: len(v) for c, v in manifest.clients.items()}))
+
+
+@data_app.command("stats")
+def stats(manifest: Path, out: Path = typer.Option(Path("partition.png"), "-o")) -> None:
+    """Per-client sizes and stratum histograms of a manifest, printed and saved as a heatmap PNG."""
+    from fltp_flower.corpus import metadata, open_corpus
+    from fltp_flower.data.manifest import read_manifest
+    from fltp_flower.data.stats import client_strata, heatmap
+
+    m = read_manifest(manifest)
+    corpus = open_corpus(m.source.root if m.source.kind != "synthetic" else f"synthetic:{m.source.preset}:{m.source.seed}")
+    table = client_strata(m, metadata(corpus))
+    typer.echo(table.to_string())
+    heatmap(table, out, title=f"alpha={m.alpha if m.alpha is not None else 'IID'}, {m.num_clients} clients")
+    typer.echo(f"heatmap: {out}")
+
+
+def _central_data(data: str, manifest: Optional[Path], client: Optional[int], val_size: int, seed: int):
+    """(corpus, train ids, validation ids, their strata): one client's partition of a manifest, or the whole
+    training split; the validation set is the manifest's, or the fixed mixed one drawn with `seed`."""
+    from fltp_flower.corpus import metadata, open_corpus
+    from fltp_flower.data.manifest import read_manifest
+    from fltp_flower.data.partition import STRATA, validation_set
+
+    if client is not None and manifest is None:
+        _fail("--client needs --manifest (make one with `fltp data partition`)")
+    corpus = open_corpus(data, progress=True)
+    if manifest is not None:
+        m = read_manifest(manifest)
+        if client is not None and client not in m.clients:
+            _fail(f"client {client} is not in {manifest} (clients {sorted(m.clients)})")
+        train_ids = m.clients[client] if client is not None else m.train_ids
+        pairs = [(i, s) for s in STRATA for i in m.validation[s]]
+    else:
+        meta = metadata(corpus)
+        train_ids = meta.loc[meta["split"] == "train", "seq_id"].tolist()
+        val = validation_set(meta, val_size, seed)
+        pairs = list(zip(val["seq_id"], val["stratum"]))
+    return corpus, train_ids, [p[0] for p in pairs], [p[1] for p in pairs]
+
+
+@app.command("train-central")
+def train_central_cmd(
+    data: str = typer.Option("synthetic:default", help=DATA_HELP), model: str = "hivt-64", epochs: int = 8,
+    batch_size: int = 32, lr: float = 5e-4, weight_decay: float = 1e-4, dropout: float = 0.1, seed: int = 0,
+    val_size: int = 60, out: Path = typer.Option(Path("central-run"), help="checkpoints and metrics.csv"),
+    manifest: Optional[Path] = None,
+    client: Optional[int] = typer.Option(None, help="train on this client's partition only ('w/o FL')"),
+    resume: bool = False, threads: int = 0,
+) -> None:
+    """Centralized training (all train scenes, or one client's) with per-epoch validation."""
+    import torch
+
+    from fltp_flower.central import CentralConfig, train_central
+    from fltp_flower.corpus import samples
+    from fltp_flower.models.registry import model_family
+
+    if threads:
+        torch.set_num_threads(threads)
+    corpus, train_ids, val_ids, strata = _central_data(data, manifest, client, val_size, seed)
+    family = model_family(model)
+    train = samples(corpus, family, train_ids, "train", progress=True)
+    val = samples(corpus, family, val_ids, "val")
+    cfg = CentralConfig(epochs, batch_size, lr, weight_decay, dropout, seed)
+    metrics = train_central(family, train, val, strata, cfg, out, resume=resume)
+    typer.echo(json.dumps({k: round(v, 4) for k, v in metrics.items()}, indent=1))
+
+
+@app.command("evaluate")
+def evaluate_cmd(checkpoint: Path, data: str = typer.Option("synthetic:default", help=DATA_HELP),
+                 val_size: int = 60, seed: int = 0, manifest: Optional[Path] = None, batch_size: int = 32) -> None:
+    """Metrics of a checkpoint on the fixed mixed validation set, overall and per E/M/H stratum, beside the
+    constant-velocity baseline."""
+    from fltp_flower.central import load_checkpoint
+    from fltp_flower.corpus import samples
+    from fltp_flower.evaluation import constant_velocity_metrics
+    from fltp_flower.models.registry import model_family
+    from fltp_flower.training import evaluate
+
+    family, model = load_checkpoint(checkpoint, model_family)
+    corpus, _, val_ids, strata = _central_data(data, manifest, None, val_size, seed)
+    val = samples(corpus, family, val_ids, "val")
+    rows = {"model": evaluate(family, model, val, batch_size, strata),
+            "constant-velocity": constant_velocity_metrics(samples(corpus, model_family("hivt-64"), val_ids, "val"),
+                                                           strata)}
+    import pandas as pd
+
+    typer.echo(pd.DataFrame(rows).round(4).to_string())
+
+
+try:  # the visualisation commands (viz/ package at the repo root)
+    from viz.cli import viz_app
+
+    app.add_typer(viz_app, name="viz")
+except ImportError:  # pragma: no cover - viz not installed
+    pass
+
+
+def main() -> None:
+    try:
+        app()
+    except (DataError, PartitionError) as exc:
+        typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+        sys.exit(2)
+
+
+if __name__ == "__main__":
+    main()
