@@ -5,8 +5,9 @@ BIN := $(VENV)/bin
 export FLWR_TELEMETRY_ENABLED=0
 export FLWR_DISABLE_UPDATE_CHECK=1
 export FLWR_DISABLE_RUNTIME_DEPENDENCY_INSTALLATION=1
+export PATH := $(CURDIR)/$(VENV)/bin:$(PATH)
 
-.PHONY: install run test test-fast clean
+.PHONY: install run stop test test-fast clean
 
 $(BIN)/fltp: pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -17,8 +18,14 @@ $(BIN)/fltp: pyproject.toml
 
 install: $(BIN)/fltp
 
+# The main job: a federated FLTP-DR simulation on the built-in synthetic city (2 simulated vehicles).
 run: install
-	$(BIN)/fltp demo
+	$(BIN)/flwr run . --stream --federation-config 'num-supernodes=2 client-resources-num-cpus=1'
+
+# `flwr run` leaves its local SuperLink running; end it (and its children) by PID.
+stop:
+	@pids=$$(ps -eo pid=,args= | awk '/flower-superlink/ && /--port 39091/ && !/awk/ {print $$1}'); \
+	if [ -n "$$pids" ]; then kill $$pids && echo "stopped local SuperLink $$pids"; else echo "no local SuperLink running"; fi
 
 test: install
 	$(BIN)/python -m pytest -q

@@ -42,6 +42,7 @@ class RunConfig:
     output_dir: str = ""  # "" = <runs_home>/<run id>
     round_timeout: float = 600.0
     max_staleness: int = 0  # FLTP-DR: reuse a client's loss for up to this many rounds (0 = query all)
+    record_scenes: int = 6  # validation scenes drawn in the run's Rerun recording (E/M/H in turn)
     resume: str = ""  # a previous run's output folder: continue after its last completed round
 
     @classmethod

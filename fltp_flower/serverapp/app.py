@@ -20,6 +20,7 @@ from fltp_flower import __version__
 from fltp_flower.central import save_atomic
 from fltp_flower.config import RunConfig, runs_home
 from fltp_flower.recording.mcap_log import RoundLog, copy_rounds
+from fltp_flower.recording.rerun_log import open_run_recorder
 from fltp_flower.serverapp.run import RunState, build_selector, evaluation_set, load_checkpoint, save_round
 from fltp_flower.strategies.fltp import FLTPStrategy, TooFewClientsError
 
@@ -78,6 +79,9 @@ def main(grid: Grid, context: Context) -> None:
     num_clients = len(list(grid.get_node_ids()))
     state = RunState.create(cfg, num_clients)
     val = evaluation_set(state)
+    if checkpoint is not None and (out / "recording.rrd").exists():  # keep the killed run's recording
+        os.replace(out / "recording.rrd", out / f"recording.until-round-{checkpoint['round']}.rrd")
+    state.recorder = open_run_recorder(out, *val, count=cfg.record_scenes, seed=cfg.seed, recording_id=out.name)
     model = state.family.build(dropout=cfg.dropout)
     arrays = ArrayRecord(model.state_dict())
     with _open_log(out, cfg, context.run_id, -1 if checkpoint is None else checkpoint["round"]) as round_log:
@@ -99,6 +103,9 @@ def main(grid: Grid, context: Context) -> None:
         except TooFewClientsError as exc:
             print(f"[fltp] stopped: {exc}. Outputs of the finished rounds are in {out}", flush=True)
             return
+        finally:
+            state.recorder.close()
     save_atomic(result.arrays.to_torch_state_dict(), out / "final_model.pt")
-    print(f"[fltp] finished {cfg.num_server_rounds} rounds; round log {out / 'rounds.mcap'}, "
-          f"final model {out / 'final_model.pt'}, best model {out / 'best_model.pt'}", flush=True)
+    print(f"[fltp] finished {cfg.num_server_rounds} rounds; round log {out / 'rounds.mcap'}, recording "
+          f"{out / 'recording.rrd'} (`fltp viz open {out}`), final model {out / 'final_model.pt'}, best model "
+          f"{out / 'best_model.pt'}", flush=True)

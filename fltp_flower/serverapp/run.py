@@ -17,6 +17,7 @@ from fltp_flower.corpus import Corpus, ensure_manifest, open_corpus, samples
 from fltp_flower.data.manifest import Manifest, read_manifest
 from fltp_flower.models.registry import ModelFamily, model_family
 from fltp_flower.recording.mcap_log import RoundLog
+from fltp_flower.recording.rerun_log import RerunRecorder, record_round
 from fltp_flower.strategies.selectors import BaseSelector, make_selector
 from fltp_flower.training import evaluate
 
@@ -53,6 +54,7 @@ class RunState:
     manifest: Manifest
     family: ModelFamily
     best_minfde: float = math.inf
+    recorder: RerunRecorder | None = None  # the run's .rrd (predicted vs ground-truth trajectories)
 
     @classmethod
     def create(cls, cfg: RunConfig, num_clients: int) -> RunState:
@@ -88,6 +90,8 @@ def save_round(server_round: int, arrays: ArrayRecord, strategy: Any, state: Run
         model.load_state_dict(arrays.to_torch_state_dict())
         metrics = evaluate(state.family, model, val[0], cfg.batch_size, val[1])
         round_log.log("/fl/round/eval", {"round": server_round, "metrics": metrics})
+        record_round(state.recorder, state.family, model, val[0], val[1], server_round, metrics=metrics,
+                     rules=getattr(strategy, "last_rules", None) if server_round > 0 else None)
         print(f"[fltp] round {server_round}: " + " ".join(
             f"{k}={metrics[k]:.3f}" for k in ("minADE", "minFDE", "MR", "NLL")), flush=True)
         if server_round > 0 and metrics["minFDE"] < state.best_minfde:

@@ -71,6 +71,7 @@ class FLTPStrategy(FedAvg):
         self.clients: dict[int, ClientInfo] = {}
         self.norm: NormConstants | None = None
         self.start_round = 1  # > 1 when resuming
+        self.last_rules: dict[int, str] = {}  # the latest round's selection: client id -> rule
 
     # ---------------------------------------------------------------- messaging
     def _ask(
@@ -215,6 +216,7 @@ class FLTPStrategy(FedAvg):
         self._record("/fl/round/selection", {"round": server_round, "strategy": self.selector.name,
                                              "selected": list(selection.clients),
                                              "rules": [{"id": c, "rule": selection.rule[c]} for c in selection.clients]})
+        self.last_rules = dict(selection.rule)
         log(INFO, "round %d: selected %s", server_round,
             ", ".join(f"{c} ({selection.rule[c]})" for c in selection.clients))
 

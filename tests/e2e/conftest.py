@@ -49,15 +49,30 @@ class FlowerRunner:
                     "FLWR_DISABLE_UPDATE_CHECK": "1", "FLWR_DISABLE_RUNTIME_DEPENDENCY_INSTALLATION": "1",
                     "OMP_NUM_THREADS": "1"}
 
+    def command(self, num_supernodes: int, **run_config: object) -> list[str]:
+        overrides = " ".join(f'{k}="{v}"' if isinstance(v, str) else f"{k}={v}" for k, v in run_config.items())
+        return [str(Path(sys.executable).parent / "flwr"), "run", str(REPO), "--stream", "--run-config", overrides,
+                "--federation-config", f"num-supernodes={num_supernodes} client-resources-num-cpus=1"]
+
+    def processes(self, name: str) -> list[int]:
+        """PIDs of our processes (FLWR_HOME = ours) whose command line contains `name`."""
+        out = []
+        for pid in _processes_with_home(self.flwr_home):
+            try:
+                if name in Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode():
+                    out.append(pid)
+            except OSError:
+                continue
+        return out
+
     def run(self, num_supernodes: int, timeout: float = 600, **run_config: object) -> tuple[Path, str]:
         before = set(self.runs_home.glob("*")) if self.runs_home.exists() else set()
-        overrides = " ".join(f"{k}={v!r}" if isinstance(v, str) else f"{k}={v}" for k, v in run_config.items())
-        overrides = overrides.replace("'", '"')
-        cmd = [str(Path(sys.executable).parent / "flwr"), "run", str(REPO), "--stream", "--run-config", overrides,
-               "--federation-config", f"num-supernodes={num_supernodes} client-resources-num-cpus=1"]
+        cmd = self.command(num_supernodes, **run_config)
         proc = subprocess.run(cmd, env=self.env, capture_output=True, text=True, timeout=timeout)
         log = proc.stdout + proc.stderr
         assert proc.returncode == 0, log[-4000:]
+        if run_config.get("resume"):  # a resumed run writes into the folder it resumes
+            return Path(str(run_config["resume"])), log
         new = sorted(set(self.runs_home.glob("*")) - before)
         assert len(new) == 1, f"expected one new run folder, got {new}\n{log[-3000:]}"
         return new[0], log

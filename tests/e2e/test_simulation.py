@@ -10,6 +10,7 @@ import torch
 
 from fltp_flower.models.hivt import HiVT
 from fltp_flower.recording.mcap_log import read_log, read_metadata
+from viz.load import read_rrd
 
 pytestmark = pytest.mark.slow
 COMMON = {"data": "synthetic:tiny", "val-size": 18, "batch-size": 16, "num-server-rounds": 2}
@@ -51,6 +52,13 @@ def test_fltp_dr_selects_by_complexity_then_loss(flower) -> None:
     model.load_state_dict(final)  # the aggregated global model is a valid HiVT-64
     assert not all(torch.equal(a, b) for a, b in zip(final.values(), HiVT.from_preset("hivt-64").state_dict().values()))
     assert (out / "best_model.pt").exists() and (out / "checkpoint.pt").exists()
+    rrd = read_rrd(out / "recording.rrd")  # the run's Rerun recording: metrics at every evaluated round
+    minade = [(row["round"], row) for row in rrd["/metrics/val/minADE"]]
+    assert sorted(r for r, _ in minade) == [0, 1, 2]
+    scalars = {r: next(v for k, v in row.items() if k.endswith("scalars")) for r, row in minade}
+    for r in (0, 1, 2):
+        assert float(scalars[r][0]) == pytest.approx(evals[r]["metrics"]["minADE"], rel=1e-6)
+    assert any(path.startswith("/scenes/") for path in rrd)
 
 
 def test_fltp_nll_queries_a_pool_and_takes_the_top_nll(flower) -> None:

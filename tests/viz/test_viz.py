@@ -1,0 +1,179 @@
+"""viz/: round logs -> tables, curves, selection and partition figures, MCAP -> .rrd, viewer command."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib.image as mpimg
+import numpy as np
+import pandas as pd
+import pytest
+from typer.testing import CliRunner
+from viz_fake_runs import CLIENTS, ROUNDS, SEEDS, STRATEGIES, eval_value, selected_clients, write_run
+
+from viz.cli import viz_app
+from viz.curves import curves_figure
+from viz.load import group_labels, load_run, read_rrd, run_paths
+from viz.selection import selection_figure, selection_frequency
+from viz.tables import results_table
+
+
+def _check_png(path: Path) -> np.ndarray:
+    image = mpimg.imread(path)
+    assert image.ndim == 3 and image.shape[0] > 100 and image.shape[1] > 100
+    assert image[..., :3].std() > 0.02  # not a uniform canvas
+    return image
+
+
+def test_load_run_reads_the_logged_values(runs: list[Path]) -> None:
+    run = load_run(runs[0] / "rounds.mcap")
+    assert run_paths(runs[0]).mcap == runs[0] / "rounds.mcap" and run.strategy == "fltp-dr" and run.seed == 0
+    assert list(run.eval["round"]) == list(range(ROUNDS + 1))
+    assert run.eval.loc[3, "minFDE"] == pytest.approx(eval_value("fltp-dr", 0, 3, "minFDE"))
+    # round 1 trains clients 2 (25 examples, loss 2+2) and 1 (10 examples, loss 2+1): weighted mean by hand
+    loss = run.train_loss().set_index("round")["train_loss"]
+    assert loss[1] == pytest.approx((25 * 4.0 + 10 * 3.0) / 35)
+    others = [load_run(r) for r in runs]
+    assert others[0].group == others[1].group != others[2].group  # seeds share a config, strategies don't
+    assert set(group_labels(others).values()) == set(STRATEGIES)
+
+
+def test_curves_show_the_mean_over_seeds_per_strategy(runs: list[Path], tmp_path: Path) -> None:
+    fig = curves_figure([load_run(r) for r in runs])
+    ax = fig.axes[0]
+    assert ax.get_title() == "val minADE"
+    lines = {line.get_label().split(" (")[0]: line for line in ax.get_lines()}
+    assert set(lines) == set(STRATEGIES)
+    for strategy, line in lines.items():
+        want = [np.mean([eval_value(strategy, s, r, "minADE") for s in SEEDS]) for r in range(ROUNDS + 1)]
+        np.testing.assert_allclose(line.get_ydata(), want)
+    assert len(ax.collections) == 2  # one ± std band per strategy
+    loss_ax = fig.axes[3]
+    assert all(len(line.get_xdata()) == ROUNDS for line in loss_ax.get_lines())  # train loss from round 1
+    out = tmp_path / "curves.png"
+    result = CliRunner().invoke(viz_app, ["curves", *map(str, runs), "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    _check_png(out)
+
+
+def test_table_values_equal_the_mcap_values(runs: list[Path], tmp_path: Path) -> None:
+    table = results_table([load_run(r) for r in runs], [1, 4], ["minADE", "MR"]).set_index("method")
+    for strategy in STRATEGIES:
+        for rnd in (1, 4):
+            vals = [eval_value(strategy, s, rnd, "MR") for s in SEEDS]
+            assert table.loc[strategy, f"MR@{rnd}"] == pytest.approx(np.mean(vals))
+            assert table.loc[strategy, f"MR@{rnd} std"] == pytest.approx(np.std(vals, ddof=1))
+        assert table.loc[strategy, "seeds"] == 2 and table.loc[strategy, "alpha"] == 0.5
+    out = tmp_path / "t.md"
+    result = CliRunner().invoke(viz_app, ["table", *map(str, runs), "--rounds", "2", "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    text = out.read_text()
+    mean = np.mean([eval_value("random", s, 2, "minFDE") for s in SEEDS])
+    assert "| random | 0.5 | 2 |" in text and f"{mean:.3f} ± 0.071" in text
+    csv = pd.read_csv(out.with_suffix(".csv")).set_index("method")
+    assert csv.loc["random", "minFDE@2"] == pytest.approx(mean)
+
+
+def test_a_round_missing_from_a_run_is_left_out(tmp_path: Path) -> None:
+    short = load_run(write_run(tmp_path / "short", "fltp-dr", 0, rounds=2))
+    table = results_table([short], [2, 4], ["minADE"])
+    assert table.loc[0, "minADE@2"] == pytest.approx(eval_value("fltp-dr", 0, 2, "minADE"))
+    assert pd.isna(table.loc[0, "minADE@4"])
+
+
+def test_selection_frequency_matches_the_selections(runs: list[Path], tmp_path: Path) -> None:
+    run = load_run(runs[2])  # random, seed 0
+    freq = selection_frequency(run).set_index("id")
+    for c in CLIENTS:
+        times = sum(c in selected_clients("random", 0, r) for r in range(1, ROUNDS + 1))
+        assert freq.loc[c, "frequency"] == pytest.approx(times / ROUNDS)
+        assert freq.loc[c, "kappa_mean"] == CLIENTS[c][1]
+    fig = selection_figure(load_run(runs[0]))
+    points = np.concatenate([c.get_offsets() for c in fig.axes[0].collections])
+    got = {tuple(p) for p in np.round(points, 6)}
+    # fltp-dr: client 2 every round, 1 and 3 on alternate rounds (1 on odd: rounds 1,3,5), 0 never
+    assert got == {(0.8, 1.0), (0.5, 0.6), (0.4, 0.4), (0.2, 0.0)}
+    out = tmp_path / "sel.png"
+    assert CliRunner().invoke(viz_app, ["selection", str(runs[0]), "-o", str(out)]).exit_code == 0
+    _check_png(out)
+
+
+def test_partition_heatmap_counts_strata_per_client(tmp_path: Path) -> None:
+    from fltp_flower.data.complexity import METADATA_COLUMNS, NormConstants, write_metadata
+    from fltp_flower.data.manifest import DataSource, Manifest, write_manifest
+
+    strata = {"a": "E", "b": "H", "c": "H", "d": "M", "e": "E", "f": "H"}
+    meta = pd.DataFrame({c: 0 for c in METADATA_COLUMNS}, index=range(len(strata)))
+    meta = meta.assign(
+        seq_id=list(strata),
+        stratum=list(strata.values()),
+        split="train",
+        city="A",
+        source="x",
+        kappa=0.0,
+        v=0.0,
+        d=0.0,
+    )
+    work = tmp_path / "work"
+    write_metadata(meta, work / "metadata.parquet")
+    manifest = Manifest(
+        source=DataSource(str(tmp_path), "synthetic"),
+        seed=0,
+        alpha=0.5,
+        num_clients=2,
+        clients={0: ["a", "b", "c"], 1: ["d", "e", "f"]},
+        client_city={0: "A", 1: "A"},
+        validation={"E": [], "M": [], "H": []},
+        norm=NormConstants(np.zeros(4), np.ones(4)),
+        rank_edges=np.linspace(0, 1, 10),
+    )
+    write_manifest(manifest, work / "manifests" / "m.json")
+    out = tmp_path / "p.png"
+    result = CliRunner().invoke(viz_app, ["partition", str(work / "manifests" / "m.json"), "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    _check_png(out)
+    from viz.partition import partition_figure, strata_counts
+
+    counts = strata_counts(manifest, meta)
+    assert counts.loc[0].to_dict() == {"E": 1, "M": 0, "H": 2} and counts.loc[1].to_dict() == {
+        "E": 1,
+        "M": 1,
+        "H": 1,
+    }
+    image = partition_figure(manifest, meta).axes[0].images[0].get_array()
+    np.testing.assert_array_equal(image, [[1, 0, 2], [1, 1, 1]])
+
+
+def test_mcap2rrd_holds_the_round_log_as_time_series(runs: list[Path], tmp_path: Path) -> None:
+    out = tmp_path / "run.rrd"
+    assert CliRunner().invoke(viz_app, ["mcap2rrd", str(runs[1]), "-o", str(out)]).exit_code == 0
+    rows = read_rrd(out)
+    ade = {r["round"]: r["Scalars:scalars"][0] for r in rows["/metrics/val/minADE"]}
+    assert ade == pytest.approx({r: eval_value("fltp-dr", 1, r, "minADE") for r in range(ROUNDS + 1)})
+    assert rows["/metrics/val/E/minADE"][0]["Scalars:scalars"][0] == pytest.approx(ade[0] / 2)
+    counts = {r["round"]: r["Scalars:scalars"][0] for r in rows["/selection/count/loss"]}
+    assert counts == {r: 1.0 for r in range(1, ROUNDS + 1)}
+    assert rows["/candidates/loss/3"][0]["Scalars:scalars"][0] == pytest.approx(1.3)
+
+
+def test_open_uses_the_web_viewer_on_localhost(runs: list[Path], tmp_path: Path) -> None:
+    from viz.open import recording_for, viewer_command
+
+    cmd, url = viewer_command(tmp_path / "r.rrd", web=True, web_port=9111, grpc_port=9222)
+    assert cmd[cmd.index("--bind") + 1] == "127.0.0.1" and "--web-viewer" in cmd
+    assert url.startswith("http://127.0.0.1:9111/") and "9222" in url
+    native, none = viewer_command(tmp_path / "r.rrd", web=False)
+    assert none is None and "--web-viewer" not in native
+    converted = recording_for(runs[0])  # no recording.rrd in the folder: converted from the MCAP
+    assert "/metrics/val/minADE" in read_rrd(converted)
+
+
+def test_viz_does_not_import_torch() -> None:
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, viz.cli, viz.load, viz.curves, viz.tables, viz.selection, viz.partition, viz.mcap2rrd, "
+        "viz.open, viz.screenshot; sys.exit('torch' in sys.modules)"
+    )
+    assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0

@@ -1,0 +1,83 @@
+"""A PNG of a recording in the real Rerun viewer, headless (native viewer, Mesa lavapipe over Vulkan).
+
+Needs the Vulkan driver (`scripts/install-viewer-deps.sh`); runs with WGPU_BACKEND=vulkan.
+"""
+
+from __future__ import annotations
+
+import glob
+import os
+import socket
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+
+class ViewerUnavailable(RuntimeError):
+    """The headless viewer cannot run here (no Vulkan driver, no viewer binary, or it failed to start)."""
+
+
+def viewer_problem() -> str | None:
+    """Why the headless viewer cannot run here, or None."""
+    if not glob.glob("/usr/share/vulkan/icd.d/lvp_icd*.json"):
+        return "no Mesa lavapipe Vulkan driver (run scripts/install-viewer-deps.sh)"
+    try:
+        import rerun_cli
+        from rerun.experimental import ViewerClient  # noqa: F401
+    except ImportError as exc:
+        return f"rerun viewer API unavailable: {exc}"
+    if not (Path(rerun_cli.__file__).parent / "rerun").exists():
+        return "the rerun viewer binary is not in the rerun-sdk wheel"
+    return None
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def screenshot(
+    rrd: str | Path,
+    out: str | Path,
+    round: int | None = None,
+    settle_s: float = 8.0,
+    ready: Callable[[Path], bool] | None = None,
+    timeout_s: float = 60.0,
+) -> Path:
+    """Open `rrd`, move the time cursor to `round` (None: the end) and save a 1920×1080 PNG to `out`.
+
+    Without `ready`, waits `settle_s` for the file to load; with it, retakes the shot every 2 s until
+    `ready(png)` or `timeout_s`."""
+    problem = viewer_problem()
+    if problem:
+        raise ViewerUnavailable(problem)
+    from rerun.experimental import ViewerClient
+
+    out = Path(out).resolve()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    os.environ.setdefault("WGPU_BACKEND", "vulkan")
+    os.environ.setdefault("XDG_RUNTIME_DIR", tempfile.mkdtemp(prefix="rerun-xdg-"))
+    tmp = out.with_name(f".{out.stem}.tmp.png")
+    try:
+        client = ViewerClient.spawn(headless=True, port=_free_port(), hide_welcome_screen=True)
+    except Exception as exc:  # adapter / process start failures
+        raise ViewerUnavailable(f"the headless viewer did not start: {exc}") from exc
+    with client as viewer:
+        viewer.open(str(Path(rrd).resolve()))
+        deadline = time.monotonic() + timeout_s
+        time.sleep(2.0 if ready else settle_s)
+        while True:
+            if round is not None:
+                viewer.set_time("round", sequence=int(round))
+                time.sleep(1.0)
+            viewer.save_screenshot(str(tmp))
+            if ready is None or (tmp.exists() and ready(tmp)) or time.monotonic() > deadline:
+                break
+            time.sleep(2.0)
+        viewer.quit()
+    if not tmp.exists():
+        raise ViewerUnavailable("the viewer wrote no screenshot")
+    os.replace(tmp, out)
+    return out
