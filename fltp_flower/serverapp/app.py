@@ -82,6 +82,7 @@ def main(grid: Grid, context: Context) -> None:
     if checkpoint is not None and (out / "recording.rrd").exists():  # keep the killed run's recording
         os.replace(out / "recording.rrd", out / f"recording.until-round-{checkpoint['round']}.rrd")
     state.recorder = open_run_recorder(out, *val, count=cfg.record_scenes, seed=cfg.seed, recording_id=out.name)
+    torch.manual_seed(cfg.seed)  # the initial global model is a function of the seed
     model = state.family.build(dropout=cfg.dropout)
     arrays = ArrayRecord(model.state_dict())
     with _open_log(out, cfg, context.run_id, -1 if checkpoint is None else checkpoint["round"]) as round_log:

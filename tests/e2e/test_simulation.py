@@ -53,7 +53,7 @@ def test_fltp_dr_selects_by_complexity_then_loss(flower) -> None:
     assert not all(torch.equal(a, b) for a, b in zip(final.values(), HiVT.from_preset("hivt-64").state_dict().values()))
     assert (out / "best_model.pt").exists() and (out / "checkpoint.pt").exists()
     rrd = read_rrd(out / "recording.rrd")  # the run's Rerun recording: metrics at every evaluated round
-    minade = [(row["round"], row) for row in rrd["/metrics/val/minADE"]]
+    minade = [(row["round"], row) for row in rrd["/metrics/val/minADE"] if row["round"] is not None]
     assert sorted(r for r, _ in minade) == [0, 1, 2]
     scalars = {r: next(v for k, v in row.items() if k.endswith("scalars")) for r, row in minade}
     for r in (0, 1, 2):

@@ -1,0 +1,75 @@
+"""FLTP-DR with and without stale-loss reuse (`max-staleness`): loss queries saved vs accuracy, side by side.
+
+Runs the real app twice with `flwr run` (same seed, data and federation; only max-staleness differs) and prints,
+per run: loss evaluations asked of clients, ServerApp wall time, final validation minADE / minFDE.
+
+    python benchmarks/bench_staleness.py --rounds 6 --nodes 4 --staleness 3
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from fltp_flower.recording.mcap_log import read_log  # noqa: E402
+
+
+def _run(env: dict[str, str], out: Path, nodes: int, **config: object) -> tuple[Path, float]:
+    text = " ".join(f'{k}="{v}"' if isinstance(v, str) else f"{k}={v}" for k, v in config.items())
+    cmd = [str(Path(sys.executable).parent / "flwr"), "run", str(REPO), "--stream", "--run-config",
+           f'{text} output-dir="{out}"', "--federation-config",
+           f"num-supernodes={nodes} client-resources-num-cpus=1"]
+    start = time.perf_counter()
+    subprocess.run(cmd, env=env, check=True, stdout=subprocess.DEVNULL)
+    (run,) = list(out.iterdir())
+    return run, time.perf_counter() - start
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rounds", type=int, default=6)
+    parser.add_argument("--nodes", type=int, default=4)
+    parser.add_argument("--staleness", type=int, default=3)
+    parser.add_argument("--data", default="synthetic:tiny")
+    args = parser.parse_args()
+    root = Path(tempfile.mkdtemp(prefix="bench-staleness-"))
+    env = {**os.environ, "FLWR_HOME": str(root / "flwr"), "FLTP_DATA_HOME": str(root / "data"),
+           "FLWR_TELEMETRY_ENABLED": "0", "FLWR_DISABLE_UPDATE_CHECK": "1",
+           "FLWR_DISABLE_RUNTIME_DEPENDENCY_INSTALLATION": "1", "OMP_NUM_THREADS": "1"}
+    common = {"strategy": "fltp-dr", "f1": 0.5, "nu": 1, "num-server-rounds": args.rounds, "data": args.data,
+              "val-size": 18, "eval-interval": args.rounds, "record-scenes": 0}
+    rows = []
+    try:
+        for staleness in (0, args.staleness):
+            run, wall = _run(env, root / f"s{staleness}", args.nodes, **common, **{"max-staleness": staleness})
+            log = read_log(run / "rounds.mcap")
+            queries = sum(len(m["queried"]) for m in log["/fl/round/candidates"])
+            final = log["/fl/round/eval"][-1]["metrics"]
+            rows.append((staleness, queries, wall, final["minADE"], final["minFDE"]))
+    finally:  # the local SuperLink these runs started, by PID (its environment names our FLWR_HOME)
+        want = f"FLWR_HOME={root / 'flwr'}".encode()
+        for proc in Path("/proc").iterdir():
+            try:
+                if proc.name.isdigit() and want in (proc / "environ").read_bytes().split(b"\0"):
+                    os.kill(int(proc.name), signal.SIGTERM)
+            except OSError:
+                pass
+    print(f"FLTP-DR, {args.nodes} clients, {args.rounds} rounds, data {args.data}")
+    print(f"{'max-staleness':>13} {'loss queries':>12} {'wall s':>8} {'minADE':>8} {'minFDE':>8}")
+    for staleness, queries, wall, ade, fde in rows:
+        print(f"{staleness:>13} {queries:>12} {wall:>8.1f} {ade:>8.3f} {fde:>8.3f}")
+    saved = 1 - rows[1][1] / max(rows[0][1], 1)
+    print(f"reuse saves {saved:.0%} of the loss queries; minFDE changes by {rows[1][4] - rows[0][4]:+.3f} m")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,100 @@
+"""Local training, evaluation, selection values and the central trainer on real samples of the built-in city."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import pytest
+import torch
+
+from fltp_flower.central import CentralConfig, load_checkpoint, train_central
+from fltp_flower.corpus import metadata, open_corpus, samples
+from fltp_flower.models.metrics import per_scene_metrics
+from fltp_flower.models.registry import model_family
+from fltp_flower.training import TrainConfig, batches, evaluate, selection_values, train_local
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory: pytest.TempPathFactory) -> tuple[list[dict], list[dict]]:
+    mp = pytest.MonkeyPatch()
+    mp.setenv("FLTP_DATA_HOME", str(tmp_path_factory.mktemp("data")))
+    corpus = open_corpus("synthetic:tiny")
+    meta = metadata(corpus)
+    suburb = meta[meta["city"] == "SUBURB"]
+    family = model_family("hivt-64")
+    train = samples(corpus, family, suburb[suburb["split"] == "train"]["seq_id"].tolist()[:6], "train")
+    val = samples(corpus, family, suburb[suburb["split"] == "val"]["seq_id"].tolist()[:4], "val")
+    mp.undo()
+    return train, val
+
+
+def _model(seed: int = 0) -> torch.nn.Module:
+    torch.manual_seed(seed)
+    return model_family("hivt-64").build(dropout=0.1)
+
+
+def test_train_local_is_deterministic_and_reports_scalars(tiny) -> None:
+    family = model_family("hivt-64")
+    a, b = _model(), _model()
+    cfg = TrainConfig(epochs=2, batch_size=4, lr=1e-3)
+    ra = train_local(family, a, tiny[0], cfg, seed=7)
+    rb = train_local(family, b, tiny[0], cfg, seed=7)
+    assert ra.num_examples == 6 and ra.steps == 4 and ra.loss == pytest.approx(rb.loss)
+    for pa, pb in zip(a.parameters(), b.parameters()):
+        torch.testing.assert_close(pa, pb, rtol=0, atol=0)
+    c = _model()
+    train_local(family, c, tiny[0], cfg, seed=8)  # another seed: another order and dropout
+    assert any(not torch.equal(pa, pc) for pa, pc in zip(a.parameters(), c.parameters()))
+
+
+def test_shuffled_batches_cover_every_sample_once(tiny) -> None:
+    family = model_family("hivt-64")
+    seen = [s for b in batches(family, tiny[0], 4, shuffle=True, seed=3) for s in b["seq_id"]]
+    assert sorted(seen) == sorted(s["seq_id"] for s in tiny[0])
+    again = [s for b in batches(family, tiny[0], 4, shuffle=True, seed=3) for s in b["seq_id"]]
+    assert seen == again
+
+
+def test_selection_values_are_scene_means_under_the_given_weights(tiny) -> None:
+    family, model = model_family("hivt-64"), _model()
+    got = selection_values(family, model, tiny[1], batch_size=3)
+    model.eval()
+    with torch.no_grad():  # reference: per scene, one at a time
+        per = [per_scene_metrics(*_target(family, model, [s])) for s in tiny[1]]
+        losses = [float(family.loss(model, family.collate([s]))) for s in tiny[1]]
+    assert got["num-examples"] == 4
+    assert got["nll"] == pytest.approx(sum(float(p["NLL"][0]) for p in per) / 4, rel=1e-5)
+    assert got["au"] == pytest.approx(sum(float(p["AU"][0]) for p in per) / 4, rel=1e-5)
+    # the loss is a batch mean over agents, so its scene-weighted mean differs from the per-scene mean only
+    # through batching; with one batch per scene it is the per-scene mean
+    single = selection_values(family, model, tiny[1], batch_size=1)
+    assert single["loss"] == pytest.approx(sum(losses) / 4, rel=1e-5)
+
+
+def _target(family, model, chunk):
+    pred = family.predict_target(model, family.collate(chunk))
+    return pred.loc, pred.scale, pred.prob, pred.y, pred.valid
+
+
+def test_evaluate_reports_overall_and_per_stratum(tiny) -> None:
+    family, model = model_family("hivt-64"), _model()
+    metrics = evaluate(family, model, tiny[1], batch_size=2, strata=["E", "E", "H", "H"])
+    assert {"minADE", "minFDE", "MR", "NLL", "brierMinFDE", "AU", "minADE/E", "minADE/H"} <= set(metrics)
+    assert "minADE/M" not in metrics
+    assert metrics["minADE"] == pytest.approx((metrics["minADE/E"] + metrics["minADE/H"]) / 2, rel=1e-6)
+
+
+def test_central_trainer_resumes_to_the_same_result(tiny, tmp_path: Path) -> None:
+    family = model_family("hivt-64")
+    cfg = CentralConfig(epochs=2, batch_size=3, lr=1e-3, seed=1)
+    straight = train_central(family, tiny[0], tiny[1], None, cfg, tmp_path / "a", progress=False)
+    first = CentralConfig(epochs=1, batch_size=3, lr=1e-3, seed=1, t_max=2)
+    train_central(family, tiny[0], tiny[1], None, first, tmp_path / "b", progress=False)
+    resumed = train_central(family, tiny[0], tiny[1], None, CentralConfig(epochs=2, batch_size=3, lr=1e-3, seed=1),
+                            tmp_path / "b", resume=True, progress=False)
+    assert resumed == pytest.approx(straight, rel=1e-6)
+    rows = list(csv.DictReader((tmp_path / "b" / "metrics.csv").open()))
+    assert [r["epoch"] for r in rows] == ["1", "2"]
+    _, model = load_checkpoint(tmp_path / "b" / "best.pt", model_family)
+    assert sum(p.numel() for p in model.parameters()) == 653_369
