@@ -77,11 +77,15 @@ def open_corpus(data: str, progress: bool = False) -> Corpus:
             with file_lock(data_home() / f".synthetic-{preset}-seed{seed}.lock"):
                 if read_info(root) is None:
                     generate_dataset(root, preset, seed=seed, progress=progress)
-        return Corpus(root, DataSource(str(root), "synthetic", preset, seed), root / "fltp")
+        identity = (root / "synthetic.json").read_bytes()  # a regenerated dataset gets a fresh work folder
+        work = root / "fltp" / hashlib.sha1(identity).hexdigest()[:10]
+        return Corpus(root, DataSource(str(root), "synthetic", preset, seed), work)
     root = Path(data).expanduser().resolve()
     if not (root / "train" / "data").is_dir():
         raise DataError(root, "not an Argoverse-format dataset root (expected <root>/train/data/*.csv)")
-    digest = hashlib.sha1(str(root).encode()).hexdigest()[:10]
+    # The split folders' mtimes change when files are added or removed: derived files are then rebuilt.
+    stamps = [str(root)] + [str((root / s / "data").stat().st_mtime_ns) for s in SPLITS if (root / s / "data").is_dir()]
+    digest = hashlib.sha1("|".join(stamps).encode()).hexdigest()[:10]
     return Corpus(root, DataSource(str(root), "argoverse-v1"), data_home() / "work" / f"{root.name}-{digest}")
 
 
