@@ -13,6 +13,7 @@ from flwr.clientapp import ClientApp
 
 from fltp_flower import protocol as P
 from fltp_flower.clientapp.data import ClientData, limit_threads, load_client_data
+from fltp_flower.clientapp.faults import injectable
 from fltp_flower.config import RunConfig
 from fltp_flower.data.complexity import NormConstants, complexity
 from fltp_flower.training import TrainConfig, evaluate, selection_values, train_local
@@ -43,6 +44,7 @@ def client_seed(seed: int, server_round: int, client_id: int) -> int:
 
 
 @app.query("describe")
+@injectable("describe")  # test-only fault injection (no-op without a `fault` node-config key)
 def describe(msg: Message, context: Context) -> Message:
     """Client id, K_c and the per-feature min/max of the raw complexity features (no scene-level values)."""
     _, data = _setup(context)
@@ -53,6 +55,7 @@ def describe(msg: Message, context: Context) -> Message:
 
 
 @app.query("complexity")
+@injectable("complexity")  # test-only fault injection (no-op without a `fault` node-config key)
 def mean_complexity(msg: Message, context: Context) -> Message:
     """κ̄_c: the mean scene complexity under the server's global normalisation constants (SPEC §5)."""
     _, data = _setup(context)
@@ -62,6 +65,7 @@ def mean_complexity(msg: Message, context: Context) -> Message:
 
 
 @app.query("values")
+@injectable("values")  # test-only fault injection (no-op without a `fault` node-config key)
 def values(msg: Message, context: Context) -> Message:
     """The asked selection values (nll, au, loss) of the sent global model over this client's scenes."""
     cfg, data = _setup(context)
@@ -75,6 +79,7 @@ def values(msg: Message, context: Context) -> Message:
 
 
 @app.train()
+@injectable("train")  # test-only fault injection (no-op without a `fault` node-config key)
 def train(msg: Message, context: Context) -> Message:
     """ClientUpdate: E local epochs of AdamW from the global weights; returns weights + scalars."""
     cfg, data = _setup(context)
@@ -89,6 +94,7 @@ def train(msg: Message, context: Context) -> Message:
 
 
 @app.evaluate()
+@injectable("evaluate")  # test-only fault injection (no-op without a `fault` node-config key)
 def local_evaluate(msg: Message, context: Context) -> Message:
     """Metrics of the sent model on this client's own scenes."""
     cfg, data = _setup(context)
