@@ -41,6 +41,8 @@ class RunConfig:
     eval_interval: int = 1
     output_dir: str = ""  # "" = <runs_home>/<run id>
     round_timeout: float = 600.0
+    max_update_norm: float = 0.0  # reject client updates whose change exceeds this L2 norm (0 = no bound)
+    num_clients: int = 0  # clients to wait for before round 1 (0 = the manifest's, or the nodes online)
     max_staleness: int = 0  # FLTP-DR: reuse a client's loss for up to this many rounds (0 = query all)
     record_scenes: int = 6  # validation scenes drawn in the run's Rerun recording (E/M/H in turn)
     resume: str = ""  # a previous run's output folder: continue after its last completed round

@@ -19,6 +19,7 @@ from flwr.serverapp import Grid, ServerApp
 from fltp_flower import __version__
 from fltp_flower.central import save_atomic
 from fltp_flower.config import RunConfig, runs_home
+from fltp_flower.data.manifest import read_manifest
 from fltp_flower.recording.mcap_log import RoundLog, copy_rounds
 from fltp_flower.recording.rerun_log import open_run_recorder
 from fltp_flower.serverapp.run import RunState, build_selector, evaluation_set, load_checkpoint, save_round
@@ -32,6 +33,20 @@ def output_dir(cfg: RunConfig, run_id: int) -> Path:
     """`<output-dir>/<date-time>-<strategy>-<run-id>` (default parent: runs_home())."""
     parent = Path(cfg.output_dir).expanduser() if cfg.output_dir else runs_home()
     return parent / f"{time.strftime('%Y%m%d-%H%M%S')}-{cfg.strategy}-{run_id}"
+
+
+def wait_for_clients(grid: Grid, cfg: RunConfig, poll_s: float = 1.0) -> int:
+    """C: `num-clients`, else the manifest's number of clients, else the nodes online now (simulation). Waits up to
+    `round-timeout` seconds for that many nodes to connect (deployment: SuperNodes may come up later)."""
+    expected = cfg.num_clients or (read_manifest(cfg.manifest).num_clients if cfg.manifest else 0)
+    if not expected:
+        return len(list(grid.get_node_ids()))
+    deadline = time.monotonic() + cfg.round_timeout
+    while (online := len(list(grid.get_node_ids()))) < expected and time.monotonic() < deadline:
+        time.sleep(poll_s)
+    if online < expected:
+        print(f"[fltp] only {online} of {expected} clients connected; going on with them", flush=True)
+    return expected
 
 
 def _resume_problem(out: Path, run_config: dict) -> str | None:
@@ -76,7 +91,7 @@ def main(grid: Grid, context: Context) -> None:
         out.mkdir(parents=True, exist_ok=True)
         (out / "config.json").write_text(json.dumps({"run-config": run_config}, indent=2, default=str))
         print(f"[fltp] run {context.run_id}: outputs in {out}", flush=True)
-    num_clients = len(list(grid.get_node_ids()))
+    num_clients = wait_for_clients(grid, cfg)
     state = RunState.create(cfg, num_clients)
     val = evaluation_set(state)
     if checkpoint is not None and (out / "recording.rrd").exists():  # keep the killed run's recording
@@ -87,7 +102,8 @@ def main(grid: Grid, context: Context) -> None:
     arrays = ArrayRecord(model.state_dict())
     with _open_log(out, cfg, context.run_id, -1 if checkpoint is None else checkpoint["round"]) as round_log:
         strategy = FLTPStrategy(build_selector(cfg, num_clients), seed=cfg.seed, round_log=round_log,
-                                query_timeout=cfg.round_timeout, train_config={}, min_clients=1)
+                                query_timeout=cfg.round_timeout, max_update_norm=cfg.max_update_norm,
+                                train_config={}, min_clients=1)
         if checkpoint is None:
             versions = {"fltp-flower": __version__, "torch": torch.__version__, "python": sys.version.split()[0]}
             round_log.log("/fl/run", {"config": run_config, "versions": versions, "seed": cfg.seed})

@@ -138,8 +138,7 @@ class FLTPStrategy(FedAvg):
         content = RecordDict({"config": ConfigRecord({P.SERVER_ROUND: server_round})})
         # Clients are unknown yet: address them by node id (negative placeholders as "client ids").
         placeholder = {-(i + 1): n for i, n in enumerate(node_ids)}
-        ok, failed = self._ask(grid, placeholder, P.DESCRIBE, content, check_id=False,
-                               timeout=None if server_round == 0 else self.query_timeout)
+        ok, failed = self._ask(grid, placeholder, P.DESCRIBE, content, check_id=False, timeout=self.query_timeout)
         fresh: list[int] = []
         for pid, rec in ok.items():
             m = rec["metrics"]
@@ -152,6 +151,7 @@ class FLTPStrategy(FedAvg):
             self.clients[cid] = ClientInfo(cid, placeholder[pid], int(m[P.NUM_EXAMPLES]), city,
                                            list(m[P.FEATURE_MIN]), list(m[P.FEATURE_MAX]))
             fresh.append(cid)
+        # not yet known by client id: these failures are recorded under the Flower node id
         self._record_failures(server_round, "describe", {placeholder[p]: r for p, r in failed.items()})
         if not fresh:
             return
@@ -163,7 +163,7 @@ class FLTPStrategy(FedAvg):
         cfg = ConfigRecord({P.FEATURE_MIN: self.norm.fmin.tolist(), P.FEATURE_MAX: self.norm.fmax.tolist(),
                             P.SCALE: self.norm.s})
         ok, failed = self._ask(grid, {c: self.clients[c].node_id for c in fresh}, P.COMPLEXITY,
-                               RecordDict({"config": cfg}), timeout=None if server_round == 0 else self.query_timeout)
+                               RecordDict({"config": cfg}), timeout=self.query_timeout)
         for cid, rec in ok.items():
             self.clients[cid].kappa_mean = float(rec["metrics"][P.KAPPA_MEAN])
         self._record_failures(server_round, "complexity", failed)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 from flwr.app import ArrayRecord
-from grid_inprocess import InProcessGrid
+from support.grid_inprocess import InProcessGrid
 
 from fltp_flower.clientapp.app import app
 from fltp_flower.config import RunConfig

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 from flwr.app import Array, ArrayRecord, Context, Message, MetricRecord, RecordDict
-from grid_inprocess import set_task_identity
+from support.grid_inprocess import set_task_identity
 
 from fltp_flower import protocol as P
 from fltp_flower.clientapp.faults import (

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 from flwr.app import ArrayRecord, ConfigRecord, Context, Message, RecordDict
-from grid_inprocess import set_task_identity, wire_bytes
+from support.grid_inprocess import set_task_identity, wire_bytes
 
 from fltp_flower import protocol as P
 from fltp_flower.clientapp.app import app

@@ -1,0 +1,8 @@
+"""Makes `tests/support` importable as `support` from every test folder."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
