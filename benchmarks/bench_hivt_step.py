@@ -6,7 +6,7 @@ The batch follows the HiVT batch contract (reference/hivt-hpnet-data.md ยง1.5, ย
 
     python benchmarks/bench_hivt_step.py --threads 1 --steps 5            # hivt-64 and hivt-128
     python benchmarks/bench_hivt_step.py --models hivt-64 --save-batch /tmp/hivt_batch.pt
-    python benchmarks/bench_hivt_step.py --retain-memory    # glibc malloc keeps freed memory (~25 % faster)
+    python benchmarks/bench_hivt_step.py --retain-memory    # glibc malloc keeps freed memory (~10 % faster)
 
 Prints, per model, median and min wall seconds per step and median process CPU seconds per step.
 

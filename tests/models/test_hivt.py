@@ -14,6 +14,7 @@ from fltp_flower.models.hivt import (
     load_official_checkpoint,
     targets_in_agent_frame,
 )
+from fltp_flower.models.hivt import edge_mlp as edge_mlp_module
 from fltp_flower.models.hivt.attention import edge_layout, graph_attention, padded_attention
 from fltp_flower.models.hivt.embedding import MultipleInputEmbedding, SingleInputEmbedding
 from fltp_flower.models.hivt.local_encoder import rotate_rows
@@ -381,6 +382,29 @@ def test_fast_embeddings_equal_module_by_module() -> None:
     )
     torch.testing.assert_close(multi([u, w]), multi.reference_forward([u, w]), atol=1e-5, rtol=1e-4)
     torch.testing.assert_close(single(u), single.embed(u), atol=1e-5, rtol=1e-4)
+
+
+def test_chunked_embedding_gradients_equal_autograd_reference(monkeypatch) -> None:
+    """The row-chunked MLP (several chunks, scattered into padded rows) has the module-by-module gradients."""
+    monkeypatch.setattr(edge_mlp_module, "CHUNK_ROWS", 7)
+    torch.manual_seed(3)
+    multi = MultipleInputEmbedding([2, 2], 16).double()
+    for p in multi.parameters():
+        p.data.add_(0.1 * torch.randn_like(p))
+    u, w = 20 * torch.randn(30, 2, dtype=torch.double), 20 * torch.randn(30, 2, dtype=torch.double)
+    table = torch.randn(12, 16, dtype=torch.double, requires_grad=True)
+    codes = torch.randint(0, 12, (30,))
+    rows = torch.randperm(41)[:30]  # 11 filler rows
+    weights = torch.randn(30, 16, dtype=torch.double)
+    params = [*multi.parameters(), table]
+    fast = multi([u, w], codes, table, out_rows=(rows, 41))
+    assert fast.shape == (41, 16) and torch.isfinite(fast).all()
+    fast_grads = torch.autograd.grad((fast[rows] * weights).sum(), params)
+    ref = multi.reference_forward([u, w], [table[codes]])
+    ref_grads = torch.autograd.grad((ref * weights).sum(), params)
+    torch.testing.assert_close(fast[rows], ref)
+    for got, want in zip(fast_grads, ref_grads):
+        torch.testing.assert_close(got, want)
 
 
 def test_padded_attention_equals_segment_softmax_attention() -> None:

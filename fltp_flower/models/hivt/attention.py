@@ -66,7 +66,7 @@ class EdgeLayout:
     of one padded [rows, D] buffer. Edge inputs must be permuted by `order` before their messages are computed.
 
     Attributes:
-        order: [E] edge permutation (sorted by target rank). rows: [E] row of each permuted edge in its bucket.
+        order: [E] edge permutation (sorted by target rank). rows: [E] padded row of each permuted edge.
         bucket_edges: number of (permuted, hence contiguous) edges of each bucket.
         targets: [N'] target ids in rank order. degrees: [N'] their in-degrees.
         buckets: (first rank, n_g, M_g, row_start) per bucket. num_rows: padded rows. num_targets: N_t.
@@ -83,7 +83,7 @@ class EdgeLayout:
 
 
 @torch.no_grad()
-def edge_layout(index: torch.Tensor, num_targets: int, max_buckets: int = 8) -> EdgeLayout:
+def edge_layout(index: torch.Tensor, num_targets: int, max_buckets: int = 16) -> EdgeLayout:
     """The padded layout of edges with targets `index` [E] (values in [0, num_targets))."""
     degree = torch.bincount(index, minlength=num_targets)
     by_degree = torch.argsort(degree, stable=True)
@@ -107,12 +107,18 @@ def edge_layout(index: torch.Tensor, num_targets: int, max_buckets: int = 8) -> 
         width = int(degrees[hi - 1])
         buckets.append((lo, hi - lo, width, row_start))
         bucket_edges.append(int(degrees[lo:hi].sum()))
-        row_base[lo:hi] = torch.arange(hi - lo, device=index.device) * width
+        row_base[lo:hi] = row_start + torch.arange(hi - lo, device=index.device) * width
         row_start += (hi - lo) * width
     rows = row_base[sorted_rank] + slot
     return EdgeLayout(
         order, rows, targets, degrees, tuple(buckets), tuple(bucket_edges), row_start, num_targets
     )
+
+
+def pad_edges(values: torch.Tensor, layout: EdgeLayout) -> torch.Tensor:
+    """Edge rows [E, ...] in `layout.order` -> their padded rows [layout.num_rows, ...] (empty slots zero)."""
+    padded = values.new_zeros((layout.num_rows, *values.shape[1:]))
+    return padded.index_copy(0, layout.rows, values)
 
 
 def padded_attention(
@@ -124,6 +130,7 @@ def padded_attention(
     num_heads: int,
     drop_p: float,
     training: bool,
+    padded: bool = False,
 ) -> torch.Tensor:
     """`graph_attention(query, lin_k(messages), lin_v(messages), ...)` without projecting every edge.
 
@@ -131,7 +138,8 @@ def padded_attention(
     softmax. agg_h = Σ_e α_e,h (W_v,h z_e + b_v,h) = W_v,h (Σ_e α_e,h z_e) + b_v,h Σ_e α_e,h. Per bucket these are
     two thin batched matmuls over the padded messages.
 
-    Args: query [N_t, D] (lin_q of the normalised targets); messages [E, D] in `layout.order`. Returns [N_t, D].
+    Args: query [N_t, D] (lin_q of the normalised targets); messages [E, D] in `layout.order`, or with
+    padded=True already in the padded rows [layout.num_rows, D] (empty slots any finite value). Returns [N_t, D].
     """
     dim = query.shape[1]
     head_dim = dim // num_heads
@@ -140,12 +148,16 @@ def padded_attention(
     q = query.index_select(0, layout.targets).view(-1, num_heads, head_dim)
     q_key = torch.einsum("nhc,hcd->nhd", q, lin_k.weight.view(num_heads, head_dim, dim)) * head_dim**-0.5
     pooled, weight_sums = [], []
+    if not padded:
+        messages = pad_edges(messages, layout)
     # split (not slicing) so that the backward pass is one concatenation, not a zero-filled copy per bucket
-    for (lo, count, width, _), z_edges, rows in zip(
-        layout.buckets, messages.split(layout.bucket_edges), layout.rows.split(layout.bucket_edges)
+    for (lo, count, width, _), z, q_bucket in zip(
+        layout.buckets,
+        messages.split([n * m for _, n, m, _ in layout.buckets]),
+        q_key.split([n for _, n, _, _ in layout.buckets]),
     ):
-        z = messages.new_zeros((count * width, dim)).index_put((rows,), z_edges).view(count, width, dim)
-        scores = torch.bmm(z, q_key[lo : lo + count].transpose(1, 2))  # [n, M, H]
+        z = z.view(count, width, dim)
+        scores = torch.bmm(z, q_bucket.transpose(1, 2))  # [n, M, H]
         empty = torch.arange(width, device=z.device) >= layout.degrees[lo : lo + count, None]
         alpha = dropout(
             torch.softmax(scores.masked_fill(empty.unsqueeze(-1), float("-inf")), dim=1), drop_p, training
@@ -189,9 +201,11 @@ class GatedAttentionBlock(nn.Module):
             nn.Linear(d, d * 4), nn.ReLU(inplace=True), Dropout(p), nn.Linear(d * 4, d), Dropout(p)
         )
 
-    def attend(self, x_norm: torch.Tensor, messages: torch.Tensor, layout: EdgeLayout) -> torch.Tensor:
-        """Gated MHA update of targets x_norm [N_t, D] from edge messages [E, D] (in `layout.order`) -> [N_t, D]
-        (after out_proj)."""
+    def attend(
+        self, x_norm: torch.Tensor, messages: torch.Tensor, layout: EdgeLayout, padded: bool = False
+    ) -> torch.Tensor:
+        """Gated MHA update of targets x_norm [N_t, D] from edge messages [E, D] (in `layout.order`; padded=True:
+        [layout.num_rows, D] in the padded rows) -> [N_t, D] (after out_proj)."""
         d = self.embed_dim
         node = F.linear(
             x_norm,
@@ -200,7 +214,15 @@ class GatedAttentionBlock(nn.Module):
         )
         query, hidden, self_proj = node.split(d, dim=-1)
         agg = padded_attention(
-            query, messages, layout, self.lin_k, self.lin_v, self.num_heads, self.attn_drop.p, self.training
+            query,
+            messages,
+            layout,
+            self.lin_k,
+            self.lin_v,
+            self.num_heads,
+            self.attn_drop.p,
+            self.training,
+            padded,
         )
         gate = torch.sigmoid(self.lin_ih(agg) + hidden)
         updated = agg + gate * (self_proj - agg)

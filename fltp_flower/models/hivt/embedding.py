@@ -8,8 +8,11 @@ Both have a fast path that is the same function, evaluated with fewer passes ove
 * Linear(c,D) followed by LayerNorm of a low-dimensional input u ∈ R^c has a closed form: with W_c, b_c the weight
   and bias centred over the D outputs, var(u) = |W_c u + b_c|² / D is a quadratic in u (computed per row from c
   numbers), so LN(W u + b) = [u·rstd, rstd] @ [γ⊙W_c, γ⊙b_c]ᵀ + β — one small-K GEMM instead of Linear + LN.
-* The per-branch second Linears and the categorical embeddings are one GEMM over [h_1, h_2, one-hot(category)]
-  (one-hot columns pass through the ReLU unchanged).
+* The per-branch first (closed-form) layers are one GEMM with a block-diagonal weight, the second Linears one GEMM
+  over [h_1, h_2]; their biases and the categorical embeddings are one [C, D] table whose row per edge is added
+  after it (a gather, no [E, D] embedding per category).
+* `MultipleInputEmbedding` runs everything after the closed-form features in cache-sized row chunks with a
+  recomputing backward (`edge_mlp.py`), so no [E, k·D] hidden activation is ever stored.
 """
 
 from __future__ import annotations
@@ -17,6 +20,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from fltp_flower.models.hivt.edge_mlp import edge_mlp
 
 
 def init_weights(module: nn.Module) -> None:
@@ -150,6 +155,7 @@ class MultipleInputEmbedding(nn.Module):
         continuous_inputs: list[torch.Tensor],
         categorical_codes: torch.Tensor | None = None,
         categorical_table: torch.Tensor | None = None,
+        out_rows: tuple[torch.Tensor, int] | None = None,
     ) -> torch.Tensor:
         """Embed E rows.
 
@@ -157,6 +163,8 @@ class MultipleInputEmbedding(nn.Module):
             continuous_inputs: one [E, c_k] tensor per branch.
             categorical_codes: [E] int64 row of `categorical_table` to add after the branch sum (optional).
             categorical_table: [C, D] summed categorical embeddings, one row per code combination.
+            out_rows: (rows [E] distinct int64, R): return [R, D] with row e's embedding at rows[e]; the other rows
+                hold finite filler values whose gradient must be zero (e.g. masked attention slots).
         """
         num_rows = continuous_inputs[0].shape[0]
         feats, blocks, biases = [], [], []
@@ -165,31 +173,23 @@ class MultipleInputEmbedding(nn.Module):
             feats.append(f)
             blocks.append(w)
             biases.append(b)
-        dim = biases[0].shape[0]
-        dtype, device = feats[0].dtype, feats[0].device
-        bias2 = torch.stack([branch[3].bias for branch in self.module_list]).sum(0)
-        second = [branch[3].weight for branch in self.module_list]
+        second = torch.cat([branch[3].weight for branch in self.module_list], dim=-1)  # [D, k·D]
+        table = torch.stack([branch[3].bias for branch in self.module_list]).sum(0, keepdim=True)  # [1, D]
         if categorical_table is not None:
-            # one-hot columns pass through the ReLU; each row has exactly one 1, so bias2 rides on the table
             assert categorical_codes is not None
-            num_codes = categorical_table.shape[0]
-            feats.append(F.one_hot(categorical_codes, num_codes).to(dtype))
-            blocks.append(torch.eye(num_codes, dtype=dtype, device=device))
-            biases.append(torch.zeros(num_codes, dtype=dtype, device=device))
-            second.append((categorical_table + bias2).t())
-        else:  # a constant-1 hidden column carries bias2
-            blocks.append(torch.zeros((1, 0), dtype=dtype, device=device))
-            biases.append(torch.ones(1, dtype=dtype, device=device))
-            second.append(bias2.unsqueeze(-1))
-        # biases enter the GEMMs as weights of a constant-1 input column (no separate bias pass over [E, ·])
-        feats.append(torch.ones((num_rows, 1), dtype=dtype, device=device))
-        weight1 = torch.cat((torch.block_diag(*blocks), torch.cat(biases).unsqueeze(-1)), dim=-1)
-        hidden = small_input_linear(torch.cat(feats, dim=-1), weight1).relu_()  # [E, k·D (+C or +1)]
-        out = hidden @ torch.cat(second, dim=-1).t()
-        a = self.aggr_embed
-        out = F.layer_norm(out, (dim,), a[0].weight, a[0].bias, a[0].eps).relu_()
-        out = F.layer_norm(F.linear(out, a[2].weight, a[2].bias), (dim,), a[3].weight, a[3].bias, a[3].eps)
-        assert out.shape[0] == num_rows
+            table = categorical_table + table
+        features = torch.cat(feats, dim=-1)
+        codes = categorical_codes if categorical_table is not None else None
+        if out_rows is not None:  # scatter the few input columns, not the [E, D] output
+            rows, num_rows = out_rows
+            features = features.new_zeros((num_rows, features.shape[1])).index_copy(0, rows, features)
+            if codes is not None:
+                codes = codes.new_zeros(num_rows).index_copy_(0, rows, codes)
+        # hidden [E, k·D] = relu(features @ block_diag(blocks)ᵀ + biases); the rest in row chunks (edge_mlp.py)
+        out = edge_mlp(
+            features, torch.block_diag(*blocks), torch.cat(biases), second, table, codes, self.aggr_embed
+        )
+        assert out.shape[0] == (num_rows if out_rows is None else out_rows[1])
         return out
 
     def reference_forward(

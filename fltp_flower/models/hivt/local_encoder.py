@@ -86,9 +86,10 @@ class AAEncoder(GatedAttentionBlock):
             [
                 rotate_rows(x[j, step_idx], cos_i, sin_i),
                 rotate_rows(rel_all[pair_idx, step_idx], cos_i, sin_i),
-            ]
+            ],
+            out_rows=(layout.rows, layout.num_rows),
         )
-        center = center + self.attend(self.norm1(center), nbr, layout)
+        center = center + self.attend(self.norm1(center), nbr, layout, padded=True)
         center = self.feed_forward(center)
         return center.view(steps, num_nodes, -1)
 
@@ -227,8 +228,9 @@ class ALEncoder(GatedAttentionBlock):
             ],
             codes[lane],
             self.category_table(),
+            out_rows=(layout.rows, layout.num_rows),
         )
-        x_actor = x_actor + self.attend(self.norm1(x_actor), messages, layout)
+        x_actor = x_actor + self.attend(self.norm1(x_actor), messages, layout, padded=True)
         return self.feed_forward(x_actor)
 
     @staticmethod

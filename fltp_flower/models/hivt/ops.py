@@ -41,7 +41,7 @@ def retain_freed_memory(threshold_bytes: int = 1 << 30) -> bool:
     """Opt-in, process-wide: let glibc malloc serve large tensors from its heap and keep freed memory.
 
     PyTorch's CPU allocator does not cache; every tensor above glibc's mmap threshold (<= 32 MiB) is a fresh mmap
-    whose pages fault on first touch, which dominates element-wise ops on [E, D] edge tensors (~25 % of a HiVT
+    whose pages fault on first touch, which dominates element-wise ops on [E, D] edge tensors (~10 % of a HiVT
     training step here). Calls mallopt(M_MMAP_THRESHOLD) and mallopt(M_TRIM_THRESHOLD); the process keeps its peak
     heap. Returns False where glibc is not available.
     """
