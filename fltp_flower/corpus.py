@@ -67,16 +67,13 @@ class Corpus:
 def open_corpus(data: str, progress: bool = False) -> Corpus:
     """The corpus named by a run config's `data` value ("synthetic:<preset>[:<seed>]" or a directory)."""
     if data.startswith(BUILTIN):
-        from fltp_flower.data.synthetic import generate_dataset, get_preset, read_info
+        from fltp_flower.data.synthetic import generate_dataset, get_preset
 
         preset, _, seed_text = data[len(BUILTIN):].partition(":")
         get_preset(preset)  # clear error for an unknown preset
         seed = int(seed_text or 0)
         root = data_home() / f"synthetic-{preset}-seed{seed}"
-        if read_info(root) is None:
-            with file_lock(data_home() / f".synthetic-{preset}-seed{seed}.lock"):
-                if read_info(root) is None:
-                    generate_dataset(root, preset, seed=seed, progress=progress)
+        generate_dataset(root, preset, seed=seed, progress=progress)  # reuses a complete one; locked inside
         identity = (root / "synthetic.json").read_bytes()  # a regenerated dataset gets a fresh work folder
         work = root / "fltp" / hashlib.sha1(identity).hexdigest()[:10]
         return Corpus(root, DataSource(str(root), "synthetic", preset, seed), work)
