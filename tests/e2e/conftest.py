@@ -72,10 +72,15 @@ class FlowerRunner:
         log = proc.stdout + proc.stderr
         assert proc.returncode == 0, log[-4000:]
         if run_config.get("resume"):  # a resumed run writes into the folder it resumes
-            return Path(str(run_config["resume"])), log
-        new = sorted(set(self.runs_home.glob("*")) - before)
-        assert len(new) == 1, f"expected one new run folder, got {new}\n{log[-3000:]}"
-        return new[0], log
+            out = Path(str(run_config["resume"]))
+        else:
+            new = sorted(set(self.runs_home.glob("*")) - before)
+            assert len(new) == 1, f"expected one new run folder, got {new}\n{log[-3000:]}"
+            out = new[0]
+        deadline = time.time() + 180  # `flwr run --stream` can return before the run ends: wait for its outputs
+        while not (out / "final_model.pt").exists() and time.time() < deadline:
+            time.sleep(1.0)
+        return out, log
 
     def stop(self) -> None:
         pids = _processes_with_home(self.flwr_home)
