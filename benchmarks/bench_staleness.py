@@ -20,7 +20,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from fltp_flower.recording.mcap_log import read_log  # noqa: E402
+from fltp_flower.recording.mcap_log import read_log
 
 
 def _run(env: dict[str, str], out: Path, nodes: int, **config: object) -> tuple[Path, float]:

@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -74,8 +73,8 @@ def score(data: str = typer.Argument(..., help=DATA_HELP)) -> None:
 @data_app.command("partition")
 def partition(data: str = typer.Argument(..., help=DATA_HELP), clients: int = 10, alpha: float = 0.5,
               seed: int = 0, val_size: int = 60, min_size: int = 2,
-              mixture: Optional[str] = typer.Option(None, help="p_H,p_M,p_E training mixture, e.g. 0.5,0.5,0"),
-              out: Optional[Path] = typer.Option(None, "-o", help="manifest path (default: in the work folder)")) -> None:
+              mixture: str | None = typer.Option(None, help="p_H,p_M,p_E training mixture, e.g. 0.5,0.5,0"),
+              out: Path | None = typer.Option(None, "-o", help="manifest path (default: in the work folder)")) -> None:
     """Complexity-aware Dirichlet(alpha) partition (alpha <= 0: IID), written once as a manifest."""
     from fltp_flower.corpus import manifest_path, metadata, open_corpus
     from fltp_flower.data.manifest import build_manifest, write_manifest
@@ -107,7 +106,7 @@ def stats(manifest: Path, out: Path = typer.Option(Path("partition.png"), "-o"))
     typer.echo(f"heatmap: {out}")
 
 
-def _central_data(data: str, manifest: Optional[Path], client: Optional[int], val_size: int, seed: int):
+def _central_data(data: str, manifest: Path | None, client: int | None, val_size: int, seed: int):
     """(corpus, train ids, validation ids, their strata): one client's partition of a manifest, or the whole
     training split; the validation set is the manifest's, or the fixed mixed one drawn with `seed`."""
     from fltp_flower.corpus import metadata, open_corpus
@@ -136,8 +135,8 @@ def train_central_cmd(
     data: str = typer.Option("synthetic:default", help=DATA_HELP), model: str = "hivt-64", epochs: int = 8,
     batch_size: int = 32, lr: float = 5e-4, weight_decay: float = 1e-4, dropout: float = 0.1, seed: int = 0,
     val_size: int = 60, out: Path = typer.Option(Path("central-run"), help="checkpoints and metrics.csv"),
-    manifest: Optional[Path] = None,
-    client: Optional[int] = typer.Option(None, help="train on this client's partition only ('w/o FL')"),
+    manifest: Path | None = None,
+    client: int | None = typer.Option(None, help="train on this client's partition only ('w/o FL')"),
     resume: bool = False, threads: int = 0,
 ) -> None:
     """Centralized training (all train scenes, or one client's) with per-epoch validation."""
@@ -160,7 +159,7 @@ def train_central_cmd(
 
 @app.command("evaluate")
 def evaluate_cmd(checkpoint: Path, data: str = typer.Option("synthetic:default", help=DATA_HELP),
-                 val_size: int = 60, seed: int = 0, manifest: Optional[Path] = None, batch_size: int = 32) -> None:
+                 val_size: int = 60, seed: int = 0, manifest: Path | None = None, batch_size: int = 32) -> None:
     """Metrics of a checkpoint on the fixed mixed validation set, overall and per E/M/H stratum, beside the
     constant-velocity baseline."""
     from fltp_flower.central import load_checkpoint

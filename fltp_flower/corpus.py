@@ -19,6 +19,7 @@ from pathlib import Path
 import pandas as pd
 
 from fltp_flower.config import data_home
+from fltp_flower.data.argoverse_v1 import atomic_write_text
 from fltp_flower.data.complexity import read_metadata, score_corpus, write_metadata
 from fltp_flower.data.dataset import feature_cache, prepare_samples, read_scene
 from fltp_flower.data.errors import DataError
@@ -113,7 +114,7 @@ def metadata(corpus: Corpus, strict: bool = False) -> pd.DataFrame:
 
         meta = score_corpus(scenes(), lambda s: split_of[s.seq_id])
         report = corpus.work / "ingest-report.txt"
-        report.write_text("".join(f"{p}: {why}\n" for p, why in failures) or "no bad files\n")
+        atomic_write_text(report, "".join(f"{p}: {why}\n" for p, why in failures) or "no bad files\n")
         if failures and strict:
             raise DataError(corpus.root, f"{len(failures)} bad file(s); see {report}")
         write_metadata(meta, path)

@@ -19,6 +19,7 @@ from flwr.serverapp import Grid, ServerApp
 from fltp_flower import __version__
 from fltp_flower.central import save_atomic
 from fltp_flower.config import RunConfig, runs_home
+from fltp_flower.data.argoverse_v1 import atomic_write_text
 from fltp_flower.data.manifest import read_manifest
 from fltp_flower.recording.mcap_log import RoundLog, copy_rounds
 from fltp_flower.recording.rerun_log import open_run_recorder
@@ -89,7 +90,7 @@ def main(grid: Grid, context: Context) -> None:
     else:
         out = output_dir(cfg, context.run_id)
         out.mkdir(parents=True, exist_ok=True)
-        (out / "config.json").write_text(json.dumps({"run-config": run_config}, indent=2, default=str))
+        atomic_write_text(out / "config.json", json.dumps({"run-config": run_config}, indent=2, default=str))
         print(f"[fltp] run {context.run_id}: outputs in {out}", flush=True)
     num_clients = wait_for_clients(grid, cfg)
     state = RunState.create(cfg, num_clients)
