@@ -20,16 +20,16 @@ def test_short_training_beats_constant_velocity(tmp_path, monkeypatch) -> None:
     torch.set_num_threads(1)
     corpus = open_corpus("synthetic:tiny")
     meta = metadata(corpus)
-    ids = meta[(meta["split"] == "train") & (meta["city"] == "SUBURB")]["seq_id"].tolist()[:8]
+    ids = meta[meta["split"] == "train"]["seq_id"].tolist()[:16]
     family = model_family("hivt-64")
     data = samples(corpus, family, ids, "train")
     baseline = constant_velocity_metrics(data)
     torch.manual_seed(0)
-    model = family.build(dropout=0.0)
+    model = family.build(dropout=0.1)
     optimizer = make_optimizer(model, lr=5e-3, weight_decay=1e-4)
-    first, _ = run_epoch(family, model, optimizer, data, batch_size=8, seed=0)
-    for step in range(1, 200):
-        last, _ = run_epoch(family, model, optimizer, data, batch_size=8, seed=step)
+    first, _ = run_epoch(family, model, optimizer, data, batch_size=16, seed=0)
+    for step in range(1, 160):  # one step per epoch
+        last, _ = run_epoch(family, model, optimizer, data, batch_size=16, seed=step)
     got = evaluate(family, model, data)
     assert last < first - 1.0
     assert got["minADE"] < baseline["minADE"], (got, baseline)
