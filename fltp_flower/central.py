@@ -14,7 +14,7 @@ import torch
 from tqdm import tqdm
 
 from fltp_flower.models.registry import ModelFamily
-from fltp_flower.training import evaluate, make_optimizer, run_epoch
+from fltp_flower.training import default_device, evaluate, make_optimizer, run_epoch
 
 
 @dataclass(frozen=True)
@@ -67,18 +67,19 @@ def train_central(
     Returns the last epoch's validation metrics."""
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
-    model = family.build(dropout=cfg.dropout)
+    device = default_device()
+    model = family.build(dropout=cfg.dropout).to(device)
     optimizer = make_optimizer(model, cfg.lr, cfg.weight_decay)
     scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=cfg.t_max or cfg.epochs, eta_min=0.0)
     start_epoch, best = 0, float("inf")
     last_path, metrics_path = out_dir / "last.pt", out_dir / "metrics.csv"
     if resume and last_path.exists():
-        state = torch.load(last_path, weights_only=False)
+        state = torch.load(last_path, weights_only=False, map_location=device)
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
         start_epoch, best = state["epoch"] + 1, state["best_minFDE"]
-        torch.set_rng_state(state["torch_rng"])
+        torch.set_rng_state(state["torch_rng"].cpu())
     elif metrics_path.exists():
         metrics_path.unlink()
     metrics: dict[str, float] = {}

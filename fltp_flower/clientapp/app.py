@@ -16,7 +16,7 @@ from fltp_flower.clientapp.data import ClientData, limit_threads, load_client_da
 from fltp_flower.clientapp.faults import injectable
 from fltp_flower.config import RunConfig
 from fltp_flower.data.complexity import NormConstants, complexity
-from fltp_flower.training import TrainConfig, evaluate, selection_values, train_local
+from fltp_flower.training import TrainConfig, default_device, evaluate, selection_values, train_local
 
 app = ClientApp()
 
@@ -30,7 +30,7 @@ def _setup(context: Context) -> tuple[RunConfig, ClientData]:
 def _model(data: ClientData, cfg: RunConfig, msg: Message) -> torch.nn.Module:
     model = data.family.build(dropout=cfg.dropout)
     model.load_state_dict(msg.content["arrays"].to_torch_state_dict())
-    return model
+    return model.to(default_device())
 
 
 def _reply(msg: Message, metrics: dict[str, int | float | list[float]], **records: object) -> Message:
