@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import csv
 import os
-import tempfile
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -13,6 +12,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
+from fltp_flower.data.files import atomic_write
 from fltp_flower.models.registry import ModelFamily
 from fltp_flower.training import default_device, evaluate, make_optimizer, run_epoch
 
@@ -29,16 +29,8 @@ class CentralConfig:
 
 
 def save_atomic(obj: object, path: Path) -> None:
-    """torch.save to a temp file in the same directory, then rename: never a half-written checkpoint."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    os.close(fd)
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """torch.save through a temp file and a rename: never a half-written checkpoint."""
+    atomic_write(path, lambda handle: torch.save(obj, handle))
 
 
 def _append_row(path: Path, row: dict[str, float]) -> None:

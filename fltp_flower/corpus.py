@@ -8,11 +8,9 @@ and are built once under a file lock so that concurrent ClientApps share them sa
 
 from __future__ import annotations
 
-import fcntl
 import functools
 import hashlib
 from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,23 +21,12 @@ from fltp_flower.data.argoverse_v1 import atomic_write_text
 from fltp_flower.data.complexity import read_metadata, score_corpus, write_metadata
 from fltp_flower.data.dataset import feature_cache, prepare_samples, read_scene
 from fltp_flower.data.errors import DataError
+from fltp_flower.data.files import file_lock
 from fltp_flower.data.manifest import DataSource, Manifest, build_manifest, read_manifest, write_manifest
 from fltp_flower.models.registry import ModelFamily
 
 BUILTIN = "synthetic:"
 SPLITS = ("train", "val")
-
-
-@contextmanager
-def file_lock(path: Path) -> Iterator[None]:
-    """An exclusive advisory lock held for the body (POSIX flock on `path`)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("a+b") as handle:
-        fcntl.flock(handle.fileno(), fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(handle.fileno(), fcntl.LOCK_UN)
 
 
 @dataclass(frozen=True)

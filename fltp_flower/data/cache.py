@@ -20,35 +20,20 @@ import json
 import math
 import os
 import pickle
-import tempfile
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
-from contextlib import contextmanager
+from contextlib import AbstractContextManager
 from pathlib import Path
 from typing import IO, Any
 
 from tqdm import tqdm
 
 from fltp_flower.data.errors import DataError
+from fltp_flower.data.files import atomic_write, file_lock
 
 Sample = dict[str, Any]
 Source = str | os.PathLike
 Loader = Callable[[], Sample]
-
-
-def atomic_write(path: Path, write: Callable[[IO[bytes]], None]) -> None:
-    """Write `path` through a temp file in the same folder, fsync, `os.replace`; no partial file on error."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            write(handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _dump_samples(samples: list[Sample], handle: IO[bytes]) -> None:
@@ -138,17 +123,9 @@ class FeatureCache:
         return not self.missing([source])
 
     # ------------------------------------------------------------------ build
-    @contextmanager
-    def _locked(self) -> Iterator[None]:
-        import fcntl  # POSIX only; imported here so that reading works anywhere
-
+    def _locked(self) -> AbstractContextManager[None]:
         self.shard_dir.mkdir(parents=True, exist_ok=True)
-        with open(self.directory / ".lock", "a+b") as lock:
-            fcntl.flock(lock.fileno(), fcntl.LOCK_EX)
-            try:
-                yield
-            finally:
-                fcntl.flock(lock.fileno(), fcntl.LOCK_UN)
+        return file_lock(self.directory / ".lock")
 
     def build(self, items: Sequence[tuple[Source, Loader]], workers: int = 0, progress: bool = False,
               skip_errors: bool = False) -> list[tuple[str, str]]:

@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import json
 import multiprocessing
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
@@ -27,6 +25,7 @@ from fltp_flower.data.argoverse_v1 import (
     write_sequence_csv,
     write_vector_map_xml,
 )
+from fltp_flower.data.files import file_lock
 from fltp_flower.data.scene import Scene
 from fltp_flower.data.synthetic.cities import CITIES, CITY_STYLES, city_network
 from fltp_flower.data.synthetic.presets import Preset, get_preset
@@ -248,7 +247,7 @@ def generate_dataset(
     if existing is not None:
         return existing
     root.mkdir(parents=True, exist_ok=True)
-    with _exclusive(root / LOCK_FILE):  # concurrent callers: one writes, the others then reuse its result
+    with file_lock(root / LOCK_FILE):  # concurrent callers: one writes, the others then reuse its result
         existing = complete()
         if existing is not None:
             return existing
@@ -294,22 +293,6 @@ def _write_dataset(root: Path, spec: Preset, seed: int, workers: int, progress: 
     atomic_write_text(root / INFO_FILE, info.to_json())
     (root / PROGRESS_FILE).unlink(missing_ok=True)
     return info
-
-
-@contextmanager
-def _exclusive(path: Path) -> Iterator[None]:
-    """Hold an exclusive advisory lock on `path` (POSIX flock; no locking where fcntl is missing)."""
-    try:
-        import fcntl
-    except ImportError:  # pragma: no cover - Windows
-        yield
-        return
-    with open(path, "a") as handle:
-        fcntl.flock(handle, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
 
 
 def _tracked(results, bar):
