@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -20,13 +19,13 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from fltp_flower.flower_processes import QUIET_FLOWER_ENV, run_config_arg, stop_processes_with_home
 from fltp_flower.recording.mcap_log import read_log
 
 
 def _run(env: dict[str, str], out: Path, nodes: int, **config: object) -> tuple[Path, float]:
-    text = " ".join(f'{k}="{v}"' if isinstance(v, str) else f"{k}={v}" for k, v in config.items())
     cmd = [str(Path(sys.executable).parent / "flwr"), "run", str(REPO), "--stream", "--run-config",
-           f'{text} output-dir="{out}"', "--federation-config",
+           run_config_arg({**config, "output-dir": str(out)}), "--federation-config",
            f"num-supernodes={nodes} client-resources-num-cpus=1"]
     start = time.perf_counter()
     subprocess.run(cmd, env=env, check=True, stdout=subprocess.DEVNULL)
@@ -42,9 +41,8 @@ def main() -> None:
     parser.add_argument("--data", default="synthetic:tiny")
     args = parser.parse_args()
     root = Path(tempfile.mkdtemp(prefix="bench-staleness-"))
-    env = {**os.environ, "FLWR_HOME": str(root / "flwr"), "FLTP_DATA_HOME": str(root / "data"),
-           "FLWR_TELEMETRY_ENABLED": "0", "FLWR_DISABLE_UPDATE_CHECK": "1",
-           "FLWR_DISABLE_RUNTIME_DEPENDENCY_INSTALLATION": "1", "OMP_NUM_THREADS": "1"}
+    env = {**os.environ, **QUIET_FLOWER_ENV, "FLWR_HOME": str(root / "flwr"), "FLTP_DATA_HOME": str(root / "data"),
+           "OMP_NUM_THREADS": "1"}
     common = {"strategy": "fltp-dr", "f1": 0.5, "nu": 1, "num-server-rounds": args.rounds, "data": args.data,
               "val-size": 18, "eval-interval": args.rounds, "record-scenes": 0}
     rows = []
@@ -56,13 +54,7 @@ def main() -> None:
             final = log["/fl/round/eval"][-1]["metrics"]
             rows.append((staleness, queries, wall, final["minADE"], final["minFDE"]))
     finally:  # the local SuperLink these runs started, by PID (its environment names our FLWR_HOME)
-        want = f"FLWR_HOME={root / 'flwr'}".encode()
-        for proc in Path("/proc").iterdir():
-            try:
-                if proc.name.isdigit() and want in (proc / "environ").read_bytes().split(b"\0"):
-                    os.kill(int(proc.name), signal.SIGTERM)
-            except OSError:
-                pass
+        stop_processes_with_home(root / "flwr")
     print(f"FLTP-DR, {args.nodes} clients, {args.rounds} rounds, data {args.data}")
     print(f"{'max-staleness':>13} {'loss queries':>12} {'wall s':>8} {'minADE':>8} {'minFDE':>8}")
     for staleness, queries, wall, ade, fde in rows:

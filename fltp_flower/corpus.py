@@ -17,11 +17,10 @@ from pathlib import Path
 import pandas as pd
 
 from fltp_flower.config import data_home
-from fltp_flower.data.argoverse_v1 import atomic_write_text
 from fltp_flower.data.complexity import read_metadata, score_corpus, write_metadata
 from fltp_flower.data.dataset import feature_cache, prepare_samples, read_scene
 from fltp_flower.data.errors import DataError
-from fltp_flower.data.files import file_lock
+from fltp_flower.data.files import atomic_write_text, file_lock
 from fltp_flower.data.manifest import DataSource, Manifest, build_manifest, read_manifest, write_manifest
 from fltp_flower.models.registry import ModelFamily
 
@@ -92,14 +91,14 @@ def metadata(corpus: Corpus, strict: bool = False) -> pd.DataFrame:
         if path.exists():
             return read_metadata(path)
         failures: list[tuple[str, str]] = []
-        split_of: dict[str, str] = {}
+        split_of: dict[str, str] = {}  # by file: Argoverse's train and val folders reuse seq ids
 
         def scenes() -> Iterator:
             for split, scene in _scenes(corpus, failures):
-                split_of[scene.seq_id] = split
+                split_of[scene.source] = split
                 yield scene
 
-        meta = score_corpus(scenes(), lambda s: split_of[s.seq_id])
+        meta = score_corpus(scenes(), lambda s: split_of[s.source])
         report = corpus.work / "ingest-report.txt"
         atomic_write_text(report, "".join(f"{p}: {why}\n" for p, why in failures) or "no bad files\n")
         if failures and strict:

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import matplotlib
@@ -12,39 +10,22 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 from matplotlib.figure import Figure
 
-__all__ = ["Figure", "atomic_write_text", "plt", "readable", "save_figure"]
+from fltp_flower.data.files import atomic_path, atomic_write_text
 
-
-def readable(path: str | Path) -> None:
-    """Give a mkstemp file (0600) the usual permissions (0666 minus the umask) before it is moved in place."""
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(path, 0o666 & ~umask)
+__all__ = ["Figure", "plt", "save_figure", "write_text"]
 
 
 def save_figure(fig: Figure, out: str | Path, dpi: int = 120) -> Path:
-    """Write `fig` as PNG via a temporary file in the same folder, then close it."""
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".png")
-    os.close(fd)
+    """Write `fig` as PNG atomically, then close it."""
     try:
-        fig.savefig(tmp, dpi=dpi, format="png")
-        readable(tmp)
-        os.replace(tmp, out)
+        with atomic_path(out, suffix=".png") as tmp:
+            fig.savefig(tmp, dpi=dpi, format="png")
     finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
         plt.close(fig)
-    return out
+    return Path(out)
 
 
-def atomic_write_text(out: str | Path, text: str) -> Path:
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    readable(tmp)
-    os.replace(tmp, out)
-    return out
+def write_text(out: str | Path, text: str) -> Path:
+    """Write `text` to `out` atomically; returns `out`."""
+    atomic_write_text(out, text)
+    return Path(out)

@@ -7,16 +7,14 @@ example-weighted mean), /train/clients/<id>/loss, /candidates/<value name>/<id>,
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import rerun as rr
 import rerun.blueprint as rrb
 
+from fltp_flower.data.files import atomic_path
 from fltp_flower.recording.mcap_log import read_log
 from fltp_flower.recording.rerun_blueprint import SELECTION_COUNTS, SELECTION_TEXT, metric_path, safe_name
-from viz._style import readable
 from viz.load import load_run
 
 
@@ -43,13 +41,10 @@ def mcap_to_rrd(run: str | Path, out: str | Path, log_time: bool = False) -> Pat
     data = load_run(run)
     log = read_log(data.paths.mcap)
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".rrd")
-    os.close(fd)
-    rec = rr.RecordingStream("fltp-flower", recording_id=f"{data.name}-mcap")
-    rec.set_log_time_enabled(log_time)
-    rec.save(tmp, default_blueprint=_blueprint())
-    try:
+    with atomic_path(out, suffix=".rrd") as tmp:
+        rec = rr.RecordingStream("fltp-flower", recording_id=f"{data.name}-mcap")
+        rec.set_log_time_enabled(log_time)
+        rec.save(tmp, default_blueprint=_blueprint())
         rec.send_property("run", rr.AnyValues(strategy=data.strategy, seed=data.seed, name=data.name))
         for _, row in data.eval.iterrows():
             rec.set_time("round", sequence=int(row["round"]))
@@ -84,9 +79,4 @@ def mcap_to_rrd(run: str | Path, out: str | Path, log_time: bool = False) -> Pat
             )
         rec.flush()
         rec.disconnect()
-        readable(tmp)
-        os.replace(tmp, out)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     return out

@@ -13,11 +13,11 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import pandas as pd
 
 from fltp_flower.config import RunConfig
-from fltp_flower.corpus import Corpus, cached_corpus, ensure_manifest, open_corpus, samples
-from fltp_flower.data.complexity import features_table
-from fltp_flower.data.dataset import read_scene
+from fltp_flower.corpus import Corpus, cached_corpus, ensure_manifest, metadata, open_corpus, samples
+from fltp_flower.data.complexity import FEATURE_NAMES, TRAIN_SPLIT
 from fltp_flower.data.errors import DataError
 from fltp_flower.data.manifest import read_manifest
 from fltp_flower.models.registry import ModelFamily, model_family
@@ -37,9 +37,13 @@ class ClientData:
 _LOADED: dict[tuple, ClientData] = {}
 
 
-def _partition_scenes(corpus: Corpus, seq_ids: list[str]) -> list[Any]:
-    md = None if corpus.map_dir is None else str(corpus.map_dir)
-    return [read_scene(corpus.scene_path(s, "train"), md) for s in seq_ids]
+def _raw_features(corpus: Corpus, seq_ids: list[str]) -> tuple[np.ndarray, str]:
+    """(S', 4) raw features [t, v, d, λ] of the train scenes among `seq_ids` and their city, from the corpus's
+    metadata table (built once, scenes read once; unreadable scenes are left out and listed in its report)."""
+    meta = metadata(corpus)
+    train = meta[meta["split"] == TRAIN_SPLIT].set_index("seq_id")
+    rows = train.loc[train.index.intersection(pd.Index(seq_ids))]
+    return rows[list(FEATURE_NAMES)].to_numpy(np.float64), (str(rows["city"].iloc[0]) if len(rows) else "")
 
 
 def load_client_data(node_config: dict[str, Any], cfg: RunConfig) -> ClientData:
@@ -68,15 +72,10 @@ def load_client_data(node_config: dict[str, Any], cfg: RunConfig) -> ClientData:
         if cid not in manifest.clients:
             raise ValueError(f"partition {cid} is not in the manifest (clients 0..{manifest.num_clients - 1})")
         seq_ids = list(manifest.clients[cid])
-    scenes = _partition_scenes(corpus, seq_ids)
-    data = ClientData(
-        client_id=cid,
-        city=scenes[0].city if scenes else "",
-        samples=samples(corpus, family, seq_ids, "train"),
-        features=features_table(scenes),
-        family=family,
-    )
-    if not data.samples:
+    features, city = _raw_features(corpus, seq_ids)
+    data = ClientData(client_id=cid, city=city, samples=samples(corpus, family, seq_ids, TRAIN_SPLIT),
+                      features=features, family=family)
+    if not data.samples or not len(features):
         raise DataError(corpus.root, f"client {cid} has no usable scenes")
     _LOADED[key] = data
     return data

@@ -7,9 +7,7 @@ AGENT and one AV track. A dataset root is `<root>/<split>/data/*.csv` with maps 
 
 from __future__ import annotations
 
-import os
 import re
-import tempfile
 import xml.etree.ElementTree as ET
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
@@ -20,6 +18,7 @@ import pandas as pd
 from scipy.spatial import cKDTree
 
 from fltp_flower.data.errors import DataError
+from fltp_flower.data.files import atomic_write_text
 from fltp_flower.data.scene import NO_LANE, NUM_STEPS, TURN_DIRECTIONS, LaneMap, Scene
 
 CSV_COLUMNS = ("TIMESTAMP", "TRACK_ID", "OBJECT_TYPE", "X", "Y", "CITY_NAME")
@@ -29,20 +28,6 @@ CITY_IDS = {"MIA": 10316, "PIT": 10314}
 _CSV_DTYPES = {"TIMESTAMP": np.float64, "TRACK_ID": object, "OBJECT_TYPE": object,
                "X": np.float64, "Y": np.float64, "CITY_NAME": object}
 _MAP_NAME = re.compile(r"pruned_argoverse_([A-Za-z]+)_(\d+)_vector_map\.xml$")
-
-
-def atomic_write_text(path: str | Path, text: str) -> None:
-    """Write `text` to `path` via a temp file in the same folder and `os.replace`."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as handle:
-            handle.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 # ----------------------------------------------------------------------------------------- sequence CSV

@@ -16,8 +16,6 @@ Choices the SPEC leaves open (written down here):
 
 from __future__ import annotations
 
-import os
-import tempfile
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +24,7 @@ import numpy as np
 import pandas as pd
 
 from fltp_flower.data.errors import DataError
+from fltp_flower.data.files import atomic_path
 from fltp_flower.data.scene import NUM_STEPS, Scene
 
 FEATURE_NAMES = ("t", "v", "d", "lambda")
@@ -281,14 +280,8 @@ def write_metadata(meta: pd.DataFrame, path: str | Path) -> None:
     """Write the metadata table as parquet, atomically (temp file in the same folder, then os.replace)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_path(path, suffix=".parquet") as tmp:
         meta.to_parquet(tmp, index=False)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def read_metadata(path: str | Path) -> pd.DataFrame:

@@ -13,8 +13,6 @@ min/max protocol of SPEC §5 reproduces exactly these constants.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,6 +22,7 @@ import pandas as pd
 
 from fltp_flower.data.complexity import NUM_BINS, TRAIN_SPLIT, NormConstants, corpus_constants
 from fltp_flower.data.errors import DataError
+from fltp_flower.data.files import atomic_write_text
 from fltp_flower.data.partition import (
     STRATA,
     apply_mixture,
@@ -109,15 +108,7 @@ def write_manifest(manifest: Manifest, path: str | Path) -> None:
     """Write the manifest as JSON, atomically (temp file in the same folder, then os.replace)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    text = json.dumps(manifest.to_dict(), indent=1)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write_text(path, json.dumps(manifest.to_dict(), indent=1))
 
 
 def _is_int(x: object) -> bool:
@@ -210,17 +201,17 @@ def manifest_from_dict(data: Any, path: str | Path = "<manifest>") -> Manifest:
     validation = _id_lists(path, data["validation"], "validation")
     if set(validation) != set(STRATA):
         raise DataError(path, f"'validation' must have exactly the keys {list(STRATA)}")
-    seen: set[str] = set()
-    for owner, ids in [
-        *((f"client {c}", v) for c, v in sorted(clients.items())),
-        *((f"validation {s}", validation[s]) for s in STRATA),
+    seen: dict[str, set[str]] = {"train": set(), "val": set()}  # ids are unique within a split only
+    for split, owner, ids in [
+        *(("train", f"client {c}", v) for c, v in sorted(clients.items())),
+        *(("val", f"validation {s}", validation[s]) for s in STRATA),
     ]:
-        overlap = seen.intersection(ids)
+        overlap = seen[split].intersection(ids)
         if overlap or len(set(ids)) != len(ids):
             raise DataError(
                 path, f"{owner} repeats seq ids held elsewhere, e.g. {sorted(overlap or ids)[:3]}"
             )
-        seen.update(ids)
+        seen[split].update(ids)
     extra = data.get("extra", {})
     if not isinstance(extra, dict):
         raise DataError(path, "'extra' must be an object")
@@ -271,9 +262,6 @@ def build_manifest(
         train = apply_mixture(train, *mixture, seed=derive_seed(seed, _TAG_BUILD_MIXTURE))
     clients = partition_clients(train, num_clients, alpha, derive_seed(seed, _TAG_BUILD_PARTITION), min_size)
     val = validation_set(meta, val_size, derive_seed(seed, _TAG_BUILD_VALIDATION))
-    shared = set(val["seq_id"]) & set(meta.loc[meta["split"] == TRAIN_SPLIT, "seq_id"])
-    if shared:
-        raise ValueError(f"seq ids in both the train and val splits, e.g. {sorted(shared)[:3]}")
     return Manifest(
         source=source,
         seed=seed,

@@ -224,6 +224,8 @@ def stratum_entropy(meta: pd.DataFrame, parts: dict[int, list[str]], column: str
 
     Lower = more skewed; IID clients approach the entropy of the corpus histogram.
     """
+    if "split" in meta:  # clients hold train scenes; a val scene may reuse a train scene's id
+        meta = meta.sort_values("split", key=lambda s: s != "train", kind="stable")
     label_of = meta.drop_duplicates("seq_id").set_index("seq_id")[column]
     entropies = []
     for ids in parts.values():

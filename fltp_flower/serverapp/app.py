@@ -19,7 +19,7 @@ from flwr.serverapp import Grid, ServerApp
 from fltp_flower import __version__
 from fltp_flower.central import save_atomic
 from fltp_flower.config import RunConfig, runs_home
-from fltp_flower.data.argoverse_v1 import atomic_write_text
+from fltp_flower.data.files import atomic_write_text
 from fltp_flower.data.manifest import read_manifest
 from fltp_flower.recording.mcap_log import RoundLog, copy_rounds
 from fltp_flower.recording.rerun_log import open_run_recorder

@@ -95,7 +95,7 @@ BAD_MANIFESTS = {
     "non-integer client id": lambda d: d["clients"].update({"x": []}),
     "seq ids not strings": lambda d: d["clients"]["0"].append(5),
     "overlapping clients": lambda d: d["clients"]["1"].append(d["clients"]["0"][0]),
-    "validation overlaps training": lambda d: d["validation"]["E"].append(d["clients"]["0"][0]),
+    "validation id in two strata": lambda d: d["validation"]["E"].append(d["validation"]["M"][0]),
     "validation strata": lambda d: d["validation"].pop("H"),
     "client_city mismatch": lambda d: d["client_city"].pop("0"),
     "bad norm": lambda d: d["norm"].update(fmin=[0, 0]),

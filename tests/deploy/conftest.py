@@ -20,21 +20,17 @@ from pathlib import Path
 
 import pytest
 
+from fltp_flower.flower_processes import QUIET_FLOWER_ENV, run_config_arg
+
 REPO = Path(__file__).resolve().parents[2]
 DEPLOY = REPO / "deploy"
 BIN = Path(sys.executable).parent
 
 
 def flower_env(data_home: Path, runs_home: Path) -> dict[str, str]:
-    return {**os.environ, "FLTP_DATA_HOME": str(data_home), "FLTP_RUNS_HOME": str(runs_home),
-            "FLWR_TELEMETRY_ENABLED": "0", "FLWR_DISABLE_UPDATE_CHECK": "1",
-            "FLWR_DISABLE_RUNTIME_DEPENDENCY_INSTALLATION": "1", "OMP_NUM_THREADS": "1",
+    return {**os.environ, **QUIET_FLOWER_ENV, "FLTP_DATA_HOME": str(data_home), "FLTP_RUNS_HOME": str(runs_home),
+            "OMP_NUM_THREADS": "1",
             "FLWR_BIN_DIR": str(BIN), "PATH": f"{BIN}:{os.environ.get('PATH', '')}"}
-
-
-def run_config_arg(run_config: dict[str, object]) -> str:
-    """`--run-config` text: strings in double quotes, numbers as they are."""
-    return " ".join(f'{k}="{v}"' if isinstance(v, str) else f"{k}={v}" for k, v in run_config.items())
 
 
 def _kill_group(pid: int, sig: int) -> None:

@@ -4,7 +4,6 @@ stops the SuperLink it started, by PID, afterwards."""
 from __future__ import annotations
 
 import os
-import signal
 import socket
 import subprocess
 import sys
@@ -13,6 +12,13 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+
+from fltp_flower.flower_processes import (
+    QUIET_FLOWER_ENV,
+    processes_with_home,
+    run_config_arg,
+    stop_processes_with_home,
+)
 
 REPO = Path(__file__).resolve().parents[2]
 LOCAL_SUPERLINK_PORT = 39091
@@ -23,41 +29,24 @@ def _port_open(port: int) -> bool:
         return s.connect_ex(("127.0.0.1", port)) == 0
 
 
-def _processes_with_home(flwr_home: Path) -> list[int]:
-    """PIDs of processes whose environment has FLWR_HOME=flwr_home (the ones our runs started)."""
-    want = f"FLWR_HOME={flwr_home}".encode()
-    pids = []
-    for proc in Path("/proc").iterdir():
-        if not proc.name.isdigit() or int(proc.name) == os.getpid():
-            continue
-        try:
-            if want in (proc / "environ").read_bytes().split(b"\0"):
-                pids.append(int(proc.name))
-        except OSError:
-            continue
-    return pids
-
-
 class FlowerRunner:
     """`run(**run_config)` -> the run's output folder (one folder per call, under runs_home)."""
 
     def __init__(self, root: Path, data_home: Path) -> None:
         self.flwr_home = root / "flwr-home"
         self.runs_home = root / "runs"
-        self.env = {**os.environ, "FLWR_HOME": str(self.flwr_home), "FLTP_DATA_HOME": str(data_home),
-                    "FLTP_RUNS_HOME": str(self.runs_home), "FLWR_TELEMETRY_ENABLED": "0",
-                    "FLWR_DISABLE_UPDATE_CHECK": "1", "FLWR_DISABLE_RUNTIME_DEPENDENCY_INSTALLATION": "1",
-                    "OMP_NUM_THREADS": "1"}
+        self.env = {**os.environ, **QUIET_FLOWER_ENV, "FLWR_HOME": str(self.flwr_home),
+                    "FLTP_DATA_HOME": str(data_home), "FLTP_RUNS_HOME": str(self.runs_home), "OMP_NUM_THREADS": "1"}
 
     def command(self, num_supernodes: int, **run_config: object) -> list[str]:
-        overrides = " ".join(f'{k}="{v}"' if isinstance(v, str) else f"{k}={v}" for k, v in run_config.items())
-        return [str(Path(sys.executable).parent / "flwr"), "run", str(REPO), "--stream", "--run-config", overrides,
+        return [str(Path(sys.executable).parent / "flwr"), "run", str(REPO), "--stream",
+                "--run-config", run_config_arg(run_config),
                 "--federation-config", f"num-supernodes={num_supernodes} client-resources-num-cpus=1"]
 
     def processes(self, name: str) -> list[int]:
         """PIDs of our processes (FLWR_HOME = ours) whose command line contains `name`."""
         out = []
-        for pid in _processes_with_home(self.flwr_home):
+        for pid in processes_with_home(self.flwr_home):
             try:
                 if name in Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode():
                     out.append(pid)
@@ -83,15 +72,7 @@ class FlowerRunner:
         return out, log
 
     def stop(self) -> None:
-        pids = _processes_with_home(self.flwr_home)
-        for pid in pids:
-            try:
-                os.kill(pid, signal.SIGTERM)
-            except ProcessLookupError:
-                pass
-        deadline = time.time() + 10
-        while time.time() < deadline and _processes_with_home(self.flwr_home):
-            time.sleep(0.2)
+        stop_processes_with_home(self.flwr_home)
 
 
 @pytest.fixture(scope="session")

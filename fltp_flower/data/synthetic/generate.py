@@ -19,13 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from fltp_flower.data.argoverse_v1 import (
-    VectorMap,
-    atomic_write_text,
-    write_sequence_csv,
-    write_vector_map_xml,
-)
-from fltp_flower.data.files import file_lock
+from fltp_flower.data.argoverse_v1 import VectorMap, write_sequence_csv, write_vector_map_xml
+from fltp_flower.data.files import atomic_write_text, file_lock
 from fltp_flower.data.scene import Scene
 from fltp_flower.data.synthetic.cities import CITIES, CITY_STYLES, city_network
 from fltp_flower.data.synthetic.presets import Preset, get_preset

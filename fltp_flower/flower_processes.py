@@ -1,0 +1,50 @@
+"""Starting and ending local Flower processes from scripts and tests: a quiet environment, `--run-config`
+text, and the processes that belong to one `FLWR_HOME` (found by their environment, ended by PID)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+from pathlib import Path
+
+QUIET_FLOWER_ENV = {
+    "FLWR_TELEMETRY_ENABLED": "0",
+    "FLWR_DISABLE_UPDATE_CHECK": "1",
+    "FLWR_DISABLE_RUNTIME_DEPENDENCY_INSTALLATION": "1",  # else the SuperLink `uv sync`s torch per run
+}
+
+
+def run_config_arg(run_config: dict[str, object]) -> str:
+    """`--run-config` text: strings in double quotes, numbers as they are."""
+    return " ".join(f'{k}="{v}"' if isinstance(v, str) else f"{k}={v}" for k, v in run_config.items())
+
+
+def processes_with_home(flwr_home: str | Path) -> list[int]:
+    """PIDs (not this process) whose environment has FLWR_HOME=`flwr_home`: what runs under that home started."""
+    want = f"FLWR_HOME={flwr_home}".encode()
+    pids = []
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit() or int(proc.name) == os.getpid():
+            continue
+        try:
+            if want in (proc / "environ").read_bytes().split(b"\0"):
+                pids.append(int(proc.name))
+        except OSError:
+            continue
+    return pids
+
+
+def stop_processes_with_home(flwr_home: str | Path, timeout_s: float = 10.0) -> list[int]:
+    """SIGTERM every process of `flwr_home` (e.g. the local SuperLink `flwr run` left running); wait up to
+    `timeout_s` for them to end. Returns the PIDs signalled."""
+    pids = processes_with_home(flwr_home)
+    for pid in pids:
+        try:
+            os.kill(pid, signal.SIGTERM)
+        except ProcessLookupError:
+            pass
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and processes_with_home(flwr_home):
+        time.sleep(0.2)
+    return pids

@@ -1,0 +1,46 @@
+"""What a ClientApp loads: its vehicle's own data folder (real Argoverse CSVs, one of them broken) and the
+complexity features it reports, which must be those of exactly the scenes it trains on."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fltp_flower.clientapp.data import load_client_data
+from fltp_flower.config import RunConfig
+from fltp_flower.corpus import open_corpus
+from fltp_flower.data.complexity import features_table
+from fltp_flower.data.dataset import read_scene
+
+SAMPLE_CSVS = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "argoverse" / "forecasting_sample" / "data"
+
+
+@pytest.fixture
+def vehicle_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    files = sorted(SAMPLE_CSVS.glob("*.csv"))[:6]
+    if not files:
+        pytest.skip(f"real Argoverse sample CSVs absent ({SAMPLE_CSVS})")
+    monkeypatch.setenv("FLTP_DATA_HOME", str(tmp_path / "home"))
+    root = tmp_path / "vehicle"
+    (root / "train" / "data").mkdir(parents=True)
+    for f in files:
+        shutil.copy(f, root / "train" / "data" / f.name)
+    (root / "train" / "data" / "broken.csv").write_text("TIMESTAMP,TRACK_ID\n1,2\n")
+    return root
+
+
+def test_own_data_folder_features_match_the_scenes_and_skip_the_bad_file(vehicle_dir: Path) -> None:
+    data = load_client_data({"data-dir": str(vehicle_dir), "client-id": 7}, RunConfig(data=str(vehicle_dir)))
+    good = sorted(p for p in (vehicle_dir / "train" / "data").glob("*.csv") if p.stem != "broken")
+    scenes = [read_scene(p, None) for p in good]
+    assert data.client_id == 7
+    assert len(data.samples) == len(good)
+    assert data.city == scenes[0].city
+    got = data.features[np.lexsort(data.features.T[::-1])]
+    want = features_table(scenes)
+    np.testing.assert_allclose(got, want[np.lexsort(want.T[::-1])])
+    report = (open_corpus(str(vehicle_dir)).work / "ingest-report.txt").read_text()
+    assert "broken.csv" in report
