@@ -98,9 +98,13 @@ def metadata(corpus: Corpus, strict: bool = False) -> pd.DataFrame:
                 split_of[scene.source] = split
                 yield scene
 
-        meta = score_corpus(scenes(), lambda s: split_of[s.source])
         report = corpus.work / "ingest-report.txt"
-        atomic_write_text(report, "".join(f"{p}: {why}\n" for p, why in failures) or "no bad files\n")
+        try:
+            meta = score_corpus(scenes(), lambda s: split_of[s.source])
+        except ValueError as exc:  # no usable train scene at all
+            raise DataError(corpus.root, f"{exc} ({len(failures)} bad file(s), listed in {report})") from None
+        finally:
+            atomic_write_text(report, "".join(f"{p}: {why}\n" for p, why in failures) or "no bad files\n")
         if failures and strict:
             raise DataError(corpus.root, f"{len(failures)} bad file(s); see {report}")
         write_metadata(meta, path)

@@ -33,7 +33,8 @@ def vehicle_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
 
 
 def test_own_data_folder_features_match_the_scenes_and_skip_the_bad_file(vehicle_dir: Path) -> None:
-    data = load_client_data({"data-dir": str(vehicle_dir), "client-id": 7}, RunConfig(data=str(vehicle_dir)))
+    with pytest.warns(UserWarning, match=r"left out .*broken\.csv: missing column"):
+        data = load_client_data({"data-dir": str(vehicle_dir), "client-id": 7}, RunConfig(data=str(vehicle_dir)))
     good = sorted(p for p in (vehicle_dir / "train" / "data").glob("*.csv") if p.stem != "broken")
     scenes = [read_scene(p, None) for p in good]
     assert data.client_id == 7
