@@ -55,7 +55,7 @@ def main() -> None:
         metrics = evaluate(family, model, val, 32, strata)
         t1 = time.perf_counter()
         record_round(
-            recorder, family, model, val, strata, rnd, metrics=metrics, rules={0: "top-loss", 1: "random"}
+            recorder, family, model, val, rnd, metrics=metrics, rules={0: "top-loss", 1: "random"}
         )
         t2 = time.perf_counter()
         eval_s.append(t1 - t0)

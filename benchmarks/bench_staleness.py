@@ -1,7 +1,8 @@
 """FLTP-DR with and without stale-loss reuse (`max-staleness`): loss queries saved vs accuracy, side by side.
 
 Runs the real app twice with `flwr run` (same seed, data and federation; only max-staleness differs) and prints,
-per run: loss evaluations asked of clients, ServerApp wall time, final validation minADE / minFDE.
+per run: loss evaluations asked of clients, wall time of rounds 1..R (from the round log's log times, so the
+first run's data generation and start-up do not count), final validation minADE / minFDE.
 
     python benchmarks/bench_staleness.py --rounds 6 --nodes 4 --staleness 3
 """
@@ -13,24 +14,28 @@ import os
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from fltp_flower.flower_processes import QUIET_FLOWER_ENV, run_config_arg, stop_processes_with_home
-from fltp_flower.recording.mcap_log import read_log
+from fltp_flower.recording.mcap_log import iter_log, read_log
 
 
-def _run(env: dict[str, str], out: Path, nodes: int, **config: object) -> tuple[Path, float]:
+def _rounds_wall_s(mcap: Path) -> float:
+    """Seconds from the end of round 0 (set-up + round-0 evaluation) to the round log's last message."""
+    times = [(int(body.get("round", 0)), log_time) for _, log_time, body in iter_log(mcap)]
+    return (max(t for _, t in times) - max(t for r, t in times if r == 0)) / 1e9
+
+
+def _run(env: dict[str, str], out: Path, nodes: int, **config: object) -> Path:
     cmd = [str(Path(sys.executable).parent / "flwr"), "run", str(REPO), "--stream", "--run-config",
            run_config_arg({**config, "output-dir": str(out)}), "--federation-config",
            f"num-supernodes={nodes} client-resources-num-cpus=1"]
-    start = time.perf_counter()
     subprocess.run(cmd, env=env, check=True, stdout=subprocess.DEVNULL)
     (run,) = list(out.iterdir())
-    return run, time.perf_counter() - start
+    return run
 
 
 def main() -> None:
@@ -48,15 +53,15 @@ def main() -> None:
     rows = []
     try:
         for staleness in (0, args.staleness):
-            run, wall = _run(env, root / f"s{staleness}", args.nodes, **common, **{"max-staleness": staleness})
-            log = read_log(run / "rounds.mcap")
+            run = _run(env, root / f"s{staleness}", args.nodes, **common, **{"max-staleness": staleness})
+            log, wall = read_log(run / "rounds.mcap"), _rounds_wall_s(run / "rounds.mcap")
             queries = sum(len(m["queried"]) for m in log["/fl/round/candidates"])
             final = log["/fl/round/eval"][-1]["metrics"]
             rows.append((staleness, queries, wall, final["minADE"], final["minFDE"]))
     finally:  # the local SuperLink these runs started, by PID (its environment names our FLWR_HOME)
         stop_processes_with_home(root / "flwr")
     print(f"FLTP-DR, {args.nodes} clients, {args.rounds} rounds, data {args.data}")
-    print(f"{'max-staleness':>13} {'loss queries':>12} {'wall s':>8} {'minADE':>8} {'minFDE':>8}")
+    print(f"{'max-staleness':>13} {'loss queries':>12} {'rounds s':>8} {'minADE':>8} {'minFDE':>8}")
     for staleness, queries, wall, ade, fde in rows:
         print(f"{staleness:>13} {queries:>12} {wall:>8.1f} {ade:>8.3f} {fde:>8.3f}")
     saved = 1 - rows[1][1] / max(rows[0][1], 1)

@@ -19,20 +19,19 @@ from collections import defaultdict
 from pathlib import Path
 
 from mcap.exceptions import McapError
-from mcap.reader import NonSeekingReader
+
+from fltp_flower.recording.mcap_log import iter_log
 
 
 def log_times(path: str | Path) -> dict[str, dict[int, float]]:
     """topic -> round -> log time in seconds (the last message of that topic and round); /fl/run under 0.
     A torn file (run still going, or killed) yields its complete chunks."""
     out: dict[str, dict[int, float]] = defaultdict(dict)
-    with Path(path).open("rb") as f:
-        try:
-            for _, channel, message in NonSeekingReader(f).iter_messages(log_time_order=False):
-                body = json.loads(message.data)
-                out[channel.topic][int(body.get("round", 0))] = message.log_time / 1e9
-        except McapError:
-            pass
+    try:
+        for topic, log_time, body in iter_log(path):
+            out[topic][int(body.get("round", 0))] = log_time / 1e9
+    except McapError:
+        pass
     return out
 
 

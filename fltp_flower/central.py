@@ -104,7 +104,7 @@ def train_central(
 
 def load_checkpoint(path: Path, family_of: object) -> tuple[ModelFamily, torch.nn.Module]:
     """A model from a `last.pt`/`best.pt` written here; `family_of(name)` gives its ModelFamily."""
-    state = torch.load(path, weights_only=False)
+    state = torch.load(path, weights_only=False, map_location="cpu")  # also a checkpoint written on a GPU
     family = family_of(state["model_name"])  # type: ignore[operator]
     model = family.build(dropout=0.0)
     model.load_state_dict(state["model"])

@@ -52,10 +52,7 @@ def ingest_cmd(root: Path, split: str = "train", strict: bool = False, workers: 
     md = str(map_dir) if map_dir.is_dir() else None
     report = ingest(iter_sequence_files(root, split), lambda p: read_scene(p, md), workers=workers, progress=True)
     typer.echo(report.summary())
-    try:
-        report.raise_if_strict(strict)
-    except DataError as exc:
-        _fail(str(exc))
+    report.raise_if_strict(strict)  # a DataError: `main` prints it and exits 2
 
 
 @data_app.command("score")
@@ -96,13 +93,15 @@ def stats(manifest: Path, out: Path = typer.Option(Path("partition.png"), "-o"))
     """Per-client sizes and stratum histograms of a manifest, printed and saved as a heatmap PNG."""
     from fltp_flower.corpus import metadata, open_corpus
     from fltp_flower.data.manifest import read_manifest
-    from fltp_flower.data.stats import client_strata, heatmap
+    from fltp_flower.data.stats import client_strata
+    from viz._style import save_figure
+    from viz.partition import partition_figure
 
     m = read_manifest(manifest)
     corpus = open_corpus(m.source.root if m.source.kind != "synthetic" else f"synthetic:{m.source.preset}:{m.source.seed}")
-    table = client_strata(m, metadata(corpus))
-    typer.echo(table.to_string())
-    heatmap(table, out, title=f"alpha={m.alpha if m.alpha is not None else 'IID'}, {m.num_clients} clients")
+    meta = metadata(corpus)
+    typer.echo(client_strata(m, meta).to_string())
+    save_figure(partition_figure(m, meta), out)
     typer.echo(f"heatmap: {out}")
 
 
@@ -143,7 +142,7 @@ def train_central_cmd(
     import torch
 
     from fltp_flower.central import CentralConfig, train_central
-    from fltp_flower.corpus import samples
+    from fltp_flower.corpus import samples, validation_samples
     from fltp_flower.models.registry import model_family
 
     if threads:
@@ -151,7 +150,7 @@ def train_central_cmd(
     corpus, train_ids, val_ids, strata = _central_data(data, manifest, client, val_size, seed)
     family = model_family(model)
     train = samples(corpus, family, train_ids, "train", progress=True)
-    val = samples(corpus, family, val_ids, "val")
+    val, strata = validation_samples(corpus, family, val_ids, strata)
     cfg = CentralConfig(epochs, batch_size, lr, weight_decay, dropout, seed)
     metrics = train_central(family, train, val, strata, cfg, out, resume=resume)
     typer.echo(json.dumps({k: round(v, 4) for k, v in metrics.items()}, indent=1))
@@ -163,28 +162,27 @@ def evaluate_cmd(checkpoint: Path, data: str = typer.Option("synthetic:default",
     """Metrics of a checkpoint on the fixed mixed validation set, overall and per E/M/H stratum, beside the
     constant-velocity baseline."""
     from fltp_flower.central import load_checkpoint
-    from fltp_flower.corpus import samples
+    from fltp_flower.corpus import validation_samples
     from fltp_flower.evaluation import constant_velocity_metrics
     from fltp_flower.models.registry import model_family
     from fltp_flower.training import evaluate
 
     family, model = load_checkpoint(checkpoint, model_family)
     corpus, _, val_ids, strata = _central_data(data, manifest, None, val_size, seed)
-    val = samples(corpus, family, val_ids, "val")
-    rows = {"model": evaluate(family, model, val, batch_size, strata),
-            "constant-velocity": constant_velocity_metrics(samples(corpus, model_family("hivt-64"), val_ids, "val"),
-                                                           strata)}
+    val, val_strata = validation_samples(corpus, family, val_ids, strata)
+    hivt = model_family("hivt-64")  # constant velocity reads HiVT's fields
+    cv, cv_strata = (val, val_strata) if family.name.startswith("hivt") else validation_samples(corpus, hivt, val_ids,
+                                                                                                strata)
+    rows = {"model": evaluate(family, model, val, batch_size, val_strata),
+            "constant-velocity": constant_velocity_metrics(cv, cv_strata)}
     import pandas as pd
 
     typer.echo(pd.DataFrame(rows).round(4).to_string())
 
 
-try:  # the visualisation commands (viz/ package at the repo root)
-    from viz.cli import viz_app
+from viz.cli import viz_app  # noqa: E402 - the visualisation commands (viz/ package, shipped with this one)
 
-    app.add_typer(viz_app, name="viz")
-except ImportError:  # pragma: no cover - viz not installed
-    pass
+app.add_typer(viz_app, name="viz")
 
 
 def main() -> None:

@@ -78,7 +78,7 @@ def _scenes(corpus: Corpus, failures: list[tuple[str, str]]) -> Iterator:
     for split in SPLITS:
         for path in corpus.split_files(split):
             try:
-                yield split, read_scene(path, md)
+                yield read_scene(path, md)
             except DataError as exc:
                 failures.append((str(path), exc.problem))
 
@@ -91,16 +91,10 @@ def metadata(corpus: Corpus, strict: bool = False) -> pd.DataFrame:
         if path.exists():
             return read_metadata(path)
         failures: list[tuple[str, str]] = []
-        split_of: dict[str, str] = {}  # by file: Argoverse's train and val folders reuse seq ids
-
-        def scenes() -> Iterator:
-            for split, scene in _scenes(corpus, failures):
-                split_of[scene.source] = split
-                yield scene
-
         report = corpus.work / "ingest-report.txt"
         try:
-            meta = score_corpus(scenes(), lambda s: split_of[s.source])
+            # the split is the file's `<split>/data/` folder (not its seq id: train and val reuse ids)
+            meta = score_corpus(_scenes(corpus, failures), lambda s: Path(s.source).parent.parent.name)
         except ValueError as exc:  # no usable train scene at all
             raise DataError(corpus.root, f"{exc} ({len(failures)} bad file(s), listed in {report})") from None
         finally:
@@ -138,6 +132,14 @@ def samples(corpus: Corpus, family: ModelFamily, seq_ids: Sequence[str], split: 
                           version=family.feature_version)
     paths = [corpus.scene_path(s, split) for s in seq_ids]
     return prepare_samples(paths, map_dir=md, featurize=featurize, cache=cache, progress=progress, strict=False)
+
+
+def validation_samples(corpus: Corpus, family: ModelFamily, seq_ids: Sequence[str], strata: Sequence[str]
+                       ) -> tuple[list[dict], list[str]]:
+    """Samples of the validation `seq_ids` (val split) and their strata, a bad file left out of both."""
+    got = samples(corpus, family, seq_ids, "val")
+    kept = {s["seq_id"] for s in got} if got and "seq_id" in got[0] else set(seq_ids)
+    return got, [s for i, s in zip(seq_ids, strata) if i in kept]
 
 
 @functools.lru_cache(maxsize=8)

@@ -8,14 +8,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from support.sample_data import SAMPLE_CSVS
 
 from fltp_flower.clientapp.data import load_client_data
 from fltp_flower.config import RunConfig
 from fltp_flower.corpus import open_corpus
 from fltp_flower.data.complexity import features_table
 from fltp_flower.data.dataset import read_scene
-
-SAMPLE_CSVS = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "argoverse" / "forecasting_sample" / "data"
 
 
 @pytest.fixture

@@ -8,14 +8,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from support.sample_data import SAMPLE_CSVS
 
 from fltp_flower.corpus import ensure_manifest, metadata, open_corpus, samples
 from fltp_flower.data.complexity import scene_features
 from fltp_flower.data.dataset import read_scene
 from fltp_flower.data.manifest import read_manifest
 from fltp_flower.models.registry import model_family
-
-SAMPLE_CSVS = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "argoverse" / "forecasting_sample" / "data"
 
 
 @pytest.fixture

@@ -10,9 +10,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 from matplotlib.figure import Figure
 
-from fltp_flower.data.files import atomic_path, atomic_write_text
+from fltp_flower.data.files import atomic_path
 
-__all__ = ["Figure", "plt", "save_figure", "write_text"]
+__all__ = ["Figure", "plt", "save_figure"]
 
 
 def save_figure(fig: Figure, out: str | Path, dpi: int = 120) -> Path:
@@ -22,10 +22,4 @@ def save_figure(fig: Figure, out: str | Path, dpi: int = 120) -> Path:
             fig.savefig(tmp, dpi=dpi, format="png")
     finally:
         plt.close(fig)
-    return Path(out)
-
-
-def write_text(out: str | Path, text: str) -> Path:
-    """Write `text` to `out` atomically; returns `out`."""
-    atomic_write_text(out, text)
     return Path(out)

@@ -54,15 +54,15 @@ def table_cmd(
     metrics: str = typer.Option("minADE,minFDE,MR", help="comma-separated"),
 ) -> None:
     """Method × α × metric at the chosen rounds: writes OUT (Markdown) and OUT with suffix .csv."""
-    from viz._style import write_text
+    from fltp_flower.data.files import atomic_write_text
     from viz.load import load_run
     from viz.tables import results_table, to_markdown
 
     chosen, names = _ints(rounds), metrics.split(",")
     table = results_table([load_run(r) for r in runs], chosen, names)
     text = to_markdown(table, chosen, names)
-    write_text(out, text)
-    write_text(out.with_suffix(".csv"), table.to_csv(index=False))
+    atomic_write_text(out, text)
+    atomic_write_text(out.with_suffix(".csv"), table.to_csv(index=False))
     typer.echo(text + f"wrote {out} and {out.with_suffix('.csv')}")
 
 

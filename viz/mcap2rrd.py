@@ -14,7 +14,13 @@ import rerun.blueprint as rrb
 
 from fltp_flower.data.files import atomic_path
 from fltp_flower.recording.mcap_log import read_log
-from fltp_flower.recording.rerun_blueprint import SELECTION_COUNTS, SELECTION_TEXT, metric_path, safe_name
+from fltp_flower.recording.rerun_blueprint import (
+    SELECTION_COUNTS,
+    SELECTION_TEXT,
+    metric_path,
+    safe_name,
+    selection_markdown,
+)
 from viz.load import load_run
 
 
@@ -69,14 +75,8 @@ def mcap_to_rrd(run: str | Path, out: str | Path, log_time: bool = False) -> Pat
             counts = sel["rule"].value_counts()
             for rule in rules:
                 rec.log(f"{SELECTION_COUNTS}/{safe_name(rule)}", rr.Scalars(float(counts.get(rule, 0))))
-            table = "".join(f"| {int(r.id)} | {r.rule} |\n" for r in sel.sort_values("id").itertuples())
-            rec.log(
-                SELECTION_TEXT,
-                rr.TextDocument(
-                    f"**round {rnd}**\n\n| client | rule |\n|---|---|\n{table}",
-                    media_type=rr.MediaType.MARKDOWN,
-                ),
-            )
+            markdown = selection_markdown(int(rnd), {int(r.id): str(r.rule) for r in sel.itertuples()})
+            rec.log(SELECTION_TEXT, rr.TextDocument(markdown, media_type=rr.MediaType.MARKDOWN))
         rec.flush()
         rec.disconnect()
     return out

@@ -15,10 +15,9 @@ from viz.load import RRD_NAME, run_paths
 
 def rerun_binary() -> str:
     """The viewer binary shipped in the rerun-sdk wheel (the `rerun` script is a wrapper that spawns it)."""
-    import rerun_cli
+    from fltp_flower.recording.rerun_log import bundled_rerun
 
-    exe = Path(rerun_cli.__file__).parent / "rerun"
-    return str(exe) if exe.exists() else "rerun"
+    return str(bundled_rerun() or "rerun")
 
 
 def recording_for(run: str | Path) -> Path:

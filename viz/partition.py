@@ -14,9 +14,9 @@ import pandas as pd
 from fltp_flower.data.complexity import read_metadata
 from fltp_flower.data.errors import DataError
 from fltp_flower.data.manifest import Manifest, read_manifest
+from fltp_flower.data.partition import STRATA
+from fltp_flower.data.stats import client_strata
 from viz._style import Figure, plt
-
-STRATA = ("E", "M", "H")
 
 
 def default_metadata(manifest_path: str | Path) -> Path:
@@ -26,19 +26,10 @@ def default_metadata(manifest_path: str | Path) -> Path:
 def strata_counts(manifest: Manifest, metadata: pd.DataFrame) -> pd.DataFrame:
     """(clients × E/M/H) scene counts, index = client id; DataError-free: ids missing from the metadata
     are counted in a "?" column."""
-    meta = metadata.sort_values("split", key=lambda s: s != "train").drop_duplicates("seq_id")
-    stratum_of = dict(zip(meta["seq_id"].astype(str), meta["stratum"].astype(str)))
-    rows = {}
-    for client, ids in sorted(manifest.clients.items()):
-        values = pd.Series([stratum_of.get(str(s), "?") for s in ids])
-        rows[client] = {s: int((values == s).sum()) for s in (*STRATA, "?")}
-    table = pd.DataFrame.from_dict(rows, orient="index")
-    if table.empty:
-        table = pd.DataFrame(columns=[*STRATA, "?"])
-    if table["?"].sum() == 0:
-        table = table.drop(columns="?")
-    table.index.name = "client"
-    return table
+    table = client_strata(manifest, metadata)
+    counts = table[list(STRATA)].astype(int)
+    unknown = table["size"] - counts.sum(axis=1)
+    return counts.assign(**{"?": unknown}) if unknown.any() else counts
 
 
 def load_partition(

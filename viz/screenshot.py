@@ -13,6 +13,8 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from fltp_flower.data.files import atomic_path
+
 
 class ViewerUnavailable(RuntimeError):
     """The headless viewer cannot run here (no Vulkan driver, no viewer binary, or it failed to start)."""
@@ -23,11 +25,12 @@ def viewer_problem() -> str | None:
     if not glob.glob("/usr/share/vulkan/icd.d/lvp_icd*.json"):
         return "no Mesa lavapipe Vulkan driver (run scripts/install-viewer-deps.sh)"
     try:
-        import rerun_cli
         from rerun.experimental import ViewerClient  # noqa: F401
     except ImportError as exc:
         return f"rerun viewer API unavailable: {exc}"
-    if not (Path(rerun_cli.__file__).parent / "rerun").exists():
+    from fltp_flower.recording.rerun_log import bundled_rerun
+
+    if bundled_rerun() is None:
         return "the rerun viewer binary is not in the rerun-sdk wheel"
     return None
 
@@ -56,28 +59,31 @@ def screenshot(
     from rerun.experimental import ViewerClient
 
     out = Path(out).resolve()
-    out.parent.mkdir(parents=True, exist_ok=True)
     os.environ.setdefault("WGPU_BACKEND", "vulkan")
     os.environ.setdefault("XDG_RUNTIME_DIR", tempfile.mkdtemp(prefix="rerun-xdg-"))
-    tmp = out.with_name(f".{out.stem}.tmp.png")
     try:
         client = ViewerClient.spawn(headless=True, port=_free_port(), hide_welcome_screen=True)
     except Exception as exc:  # adapter / process start failures
         raise ViewerUnavailable(f"the headless viewer did not start: {exc}") from exc
-    with client as viewer:
-        viewer.open(str(Path(rrd).resolve()))
-        deadline = time.monotonic() + timeout_s
-        time.sleep(2.0 if ready else settle_s)
-        while True:
-            if round is not None:
-                viewer.set_time("round", sequence=int(round))
-                time.sleep(1.0)
-            viewer.save_screenshot(str(tmp))
-            if ready is None or (tmp.exists() and ready(tmp)) or time.monotonic() > deadline:
-                break
-            time.sleep(2.0)
-        viewer.quit()
-    if not tmp.exists():
-        raise ViewerUnavailable("the viewer wrote no screenshot")
-    os.replace(tmp, out)
+    with atomic_path(out, suffix=".png") as name:
+        tmp = Path(name)
+
+        def written() -> bool:
+            return tmp.exists() and tmp.stat().st_size > 0
+
+        with client as viewer:
+            viewer.open(str(Path(rrd).resolve()))
+            deadline = time.monotonic() + timeout_s
+            time.sleep(2.0 if ready else settle_s)
+            while True:
+                if round is not None:
+                    viewer.set_time("round", sequence=int(round))
+                    time.sleep(1.0)
+                viewer.save_screenshot(str(tmp))
+                if ready is None or (written() and ready(tmp)) or time.monotonic() > deadline:
+                    break
+                time.sleep(2.0)
+            viewer.quit()
+        if not written():
+            raise ViewerUnavailable("the viewer wrote no screenshot")
     return out

@@ -68,7 +68,7 @@ def _build_shard(shard_dir: str, entries: list[tuple[str, str, Loader]], skip_er
         except (DataError, OSError) as exc:
             if not skip_errors:
                 raise
-            failures.append((source, str(exc)))
+            failures.append((source, exc.problem if isinstance(exc, DataError) else str(exc)))
             continue
         keys.append(key)
         sources.append(source)

@@ -278,8 +278,6 @@ def score_corpus(
 
 def write_metadata(meta: pd.DataFrame, path: str | Path) -> None:
     """Write the metadata table as parquet, atomically (temp file in the same folder, then os.replace)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path, suffix=".parquet") as tmp:
         meta.to_parquet(tmp, index=False)
 

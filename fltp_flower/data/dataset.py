@@ -149,7 +149,7 @@ def prepare_samples(sources: Sequence[str | Path | Scene], *, map_dir: str | Pat
     elif paths:
         by_path, failures = _load_in_memory(loaders, workers, strict)
     for source, problem in failures:
-        warnings.warn(f"left out {source}: {problem.removeprefix(f'{source}: ')}", stacklevel=2)
+        warnings.warn(f"left out {source}: {problem}", stacklevel=2)
     return [featurize(s) if isinstance(s, Scene) else by_path[Path(s)] for s in sources
             if isinstance(s, Scene) or Path(s) in by_path]
 
@@ -157,7 +157,9 @@ def prepare_samples(sources: Sequence[str | Path | Scene], *, map_dir: str | Pat
 def _try(loader: Callable[[], Sample]) -> Sample | str:
     try:
         return loader()
-    except (DataError, OSError) as exc:
+    except DataError as exc:
+        return exc.problem
+    except OSError as exc:
         return str(exc)
 
 

@@ -27,11 +27,18 @@ def file_lock(path: Path) -> Iterator[None]:
             fcntl.flock(handle.fileno(), fcntl.LOCK_UN)
 
 
-def usual_permissions(path: str | Path) -> None:
-    """Give a mkstemp file (0600) the permissions a plain `open` would (0666 minus the umask)."""
+def _read_umask() -> int:
     umask = os.umask(0)
     os.umask(umask)
-    os.chmod(path, 0o666 & ~umask)
+    return umask
+
+
+_UMASK = _read_umask()  # read once: os.umask can only be read by setting it, process-wide
+
+
+def usual_permissions(path: str | Path) -> None:
+    """Give a mkstemp file (0600) the permissions a plain `open` would (0666 minus the umask)."""
+    os.chmod(path, 0o666 & ~_UMASK)
 
 
 @contextmanager
@@ -53,14 +60,17 @@ def atomic_path(path: str | Path, suffix: str = ".tmp") -> Iterator[str]:
             os.unlink(tmp)
 
 
-def atomic_write(path: str | Path, write: Callable[[IO[bytes]], None]) -> None:
-    """Write `path` through a temp file in the same folder, fsync, `os.replace`; no partial file on error."""
+def atomic_write(path: str | Path, write: Callable[[IO[bytes]], None], fsync: bool = True) -> None:
+    """Write `path` through a temp file in the same folder (fsync'd unless told not to), then `os.replace`;
+    no partial file on error."""
     with atomic_path(path) as tmp, open(tmp, "wb") as handle:
         write(handle)
         handle.flush()
-        os.fsync(handle.fileno())
+        if fsync:
+            os.fsync(handle.fileno())
 
 
-def atomic_write_text(path: str | Path, text: str) -> None:
-    """Write `text` (UTF-8, newlines as given) to `path` atomically."""
-    atomic_write(path, lambda handle: handle.write(text.encode("utf-8")))
+def atomic_write_text(path: str | Path, text: str, fsync: bool = False) -> None:
+    """Write `text` (UTF-8, newlines as given) to `path` atomically. No fsync by default: bulk writers (the
+    synthetic city's CSVs) mark completion with a last file of their own."""
+    atomic_write(path, lambda handle: handle.write(text.encode("utf-8")), fsync=fsync)

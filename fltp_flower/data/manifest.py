@@ -106,8 +106,6 @@ class Manifest:
 
 def write_manifest(manifest: Manifest, path: str | Path) -> None:
     """Write the manifest as JSON, atomically (temp file in the same folder, then os.replace)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(path, json.dumps(manifest.to_dict(), indent=1))
 
 

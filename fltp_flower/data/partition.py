@@ -46,6 +46,14 @@ def _train_rows(meta: pd.DataFrame) -> pd.DataFrame:
     return meta[meta["split"] == TRAIN_SPLIT] if "split" in meta.columns else meta
 
 
+def labels_by_id(meta: pd.DataFrame, column: str = "stratum") -> pd.Series:
+    """seq_id -> `column`. Where an id has rows in both splits (Argoverse numbers each split from 1), its
+    train row: clients hold train scenes."""
+    if "split" in meta.columns:
+        meta = meta.sort_values("split", key=lambda s: s != TRAIN_SPLIT, kind="stable")
+    return meta.drop_duplicates("seq_id").set_index("seq_id")[column]
+
+
 def clients_per_city(counts: dict[str, int], num_clients: int) -> dict[str, int]:
     """Clients per city ∝ its scene count (largest remainder), at least one per city with scenes.
 
@@ -224,9 +232,7 @@ def stratum_entropy(meta: pd.DataFrame, parts: dict[int, list[str]], column: str
 
     Lower = more skewed; IID clients approach the entropy of the corpus histogram.
     """
-    if "split" in meta:  # clients hold train scenes; a val scene may reuse a train scene's id
-        meta = meta.sort_values("split", key=lambda s: s != "train", kind="stable")
-    label_of = meta.drop_duplicates("seq_id").set_index("seq_id")[column]
+    label_of = labels_by_id(meta, column)
     entropies = []
     for ids in parts.values():
         if not ids:

@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -118,17 +119,23 @@ class RoundLog:
         self.close()
 
 
+def iter_log(path: str | Path) -> Iterator[tuple[str, int, dict[str, Any]]]:
+    """(topic, log time in ns, message) of a round log, in write order (CRCs checked). Raises McapError where
+    a torn file (killed or still-running run) is cut off, after every complete chunk before it."""
+    with Path(path).open("rb") as f:
+        for _, channel, message in NonSeekingReader(f, validate_crcs=True).iter_messages(log_time_order=False):
+            yield channel.topic, message.log_time, json.loads(message.data)
+
+
 def read_log(path: str | Path) -> dict[str, list[dict[str, Any]]]:
     """All messages of a round log by topic, in write order. A torn file (killed run) yields every complete
     chunk; the result's key "__torn__" is [{}] when the tail was cut off."""
     out: dict[str, list[dict[str, Any]]] = {topic: [] for topic in SCHEMAS}
-    with Path(path).open("rb") as f:
-        reader = NonSeekingReader(f, validate_crcs=True)
-        try:
-            for _, channel, message in reader.iter_messages(log_time_order=False):
-                out.setdefault(channel.topic, []).append(json.loads(message.data))
-        except McapError:
-            out["__torn__"] = [{}]
+    try:
+        for topic, _, body in iter_log(path):
+            out.setdefault(topic, []).append(body)
+    except McapError:
+        out["__torn__"] = [{}]
     return out
 
 

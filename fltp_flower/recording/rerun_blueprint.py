@@ -6,7 +6,7 @@ Coordinates in the file are the scene views' (y-up) with y negated, because Reru
 from __future__ import annotations
 
 import re
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 import rerun.blueprint as rrb
@@ -38,6 +38,12 @@ RATES = ("MR",)
 LIKELIHOOD = ("NLL", "brierMinFDE")
 SELECTION_TEXT = "/selection/text"
 SELECTION_COUNTS = "/selection/count"
+
+
+def selection_markdown(round: int, rules: Mapping[int, str]) -> str:
+    """The text logged at SELECTION_TEXT: a round's selection {client id: rule} as a markdown table."""
+    rows = "".join(f"| {c} | {r} |\n" for c, r in sorted(rules.items()))
+    return f"**round {round}**: {len(rules)} client(s) selected\n\n| client | rule |\n|---|---|\n{rows}"
 
 
 def mode_colors(k: int) -> np.ndarray:
@@ -80,7 +86,8 @@ def scene_bounds(view: dict, margin: float = 8.0) -> rrb.VisualBounds2D:
             np.asarray(view["target_origin"]).reshape(1, 2),
         ]
     )
-    lo, hi = flip(pts).min(0) - margin, flip(pts).max(0) + margin
+    flipped = flip(pts)
+    lo, hi = flipped.min(0) - margin, flipped.max(0) + margin
     half = max(hi[0] - lo[0], (hi[1] - lo[1]) * 16 / 9) / 2  # keep a landscape aspect
     cx, cy = (lo + hi) / 2
     return rrb.VisualBounds2D(

@@ -20,6 +20,7 @@ file stores them with y negated (the 2D view is y-down). Entity paths (docs/reco
 from __future__ import annotations
 
 import os
+from collections import Counter
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -40,6 +41,7 @@ from fltp_flower.recording.rerun_blueprint import (
     mode_colors,
     safe_name,
     scene_path,
+    selection_markdown,
 )
 from fltp_flower.recording.rerun_scenes import (
     ELLIPSE_STEPS,
@@ -209,17 +211,8 @@ class RerunRecorder:
         """The round's selection {client id: rule} as a markdown table, and the count per rule (0 for a rule
         seen in an earlier round and unused now)."""
         self._rec.set_time("round", sequence=int(round))
-        rows = "".join(f"| {c} | {r} |\n" for c, r in sorted(rules.items()))
-        self._rec.log(
-            SELECTION_TEXT,
-            rr.TextDocument(
-                f"**round {round}**: {len(rules)} client(s) selected\n\n| client | rule |\n|---|---|\n{rows}",
-                media_type=rr.MediaType.MARKDOWN,
-            ),
-        )
-        counts: dict[str, int] = {}
-        for rule in rules.values():
-            counts[str(rule)] = counts.get(str(rule), 0) + 1
+        self._rec.log(SELECTION_TEXT, rr.TextDocument(selection_markdown(round, rules), media_type=rr.MediaType.MARKDOWN))
+        counts = Counter(str(rule) for rule in rules.values())
         for rule in sorted(self._rules | set(counts)):
             path = f"{SELECTION_COUNTS}/{safe_name(rule)}"
             if rule not in self._rules:
@@ -245,16 +238,27 @@ class RerunRecorder:
         self.close()
 
 
+def bundled_rerun() -> Path | None:
+    """The `rerun` binary shipped in the rerun-sdk wheel (viewer and `rrd` tools), or None when absent."""
+    try:
+        import rerun_cli
+    except ImportError:
+        return None
+    exe = Path(rerun_cli.__file__).parent / "rerun"
+    return exe if exe.exists() else None
+
+
 def compact_rrd(path: str | Path) -> bool:
     """Merge a finished file's small per-round chunks (`rerun rrd optimize`, ~40 % smaller), replacing the
     file atomically. False (file untouched) when the bundled CLI is missing or fails."""
     import subprocess
     import warnings
 
-    import rerun_cli
-
     path = Path(path)
-    exe = Path(rerun_cli.__file__).parent / "rerun"
+    exe = bundled_rerun()
+    if exe is None:
+        warnings.warn(f"{path}: compaction not run (no rerun binary in the rerun-sdk wheel)", stacklevel=2)
+        return False
     tmp = path.with_name(f".{path.name}.compact.rrd")
     try:
         done = subprocess.run(
@@ -298,14 +302,12 @@ def record_round(
     family: Any,
     model: Any,
     val_samples: Sequence[Mapping[str, Any]],
-    strata: Sequence[str] | None,
     server_round: int,
     metrics: Mapping[str, float] | None = None,
     rules: Mapping[int, str] | None = None,
 ) -> None:
     """Predict the recorder's scenes (taken from `val_samples` by seq_id) with `family.predict_target` in eval
-    mode under no_grad, log them (and `metrics` / `rules` when given) at `server_round`, then flush.
-    `strata` is accepted for symmetry with `evaluate`; the recorder's scenes already carry theirs."""
+    mode under no_grad, log them (and `metrics` / `rules` when given) at `server_round`, then flush."""
     if recorder is None:
         return
     import torch

@@ -13,9 +13,10 @@ from typing import Any
 
 import numpy as np
 
-HIST = 20  # observed steps
+from fltp_flower.data.partition import STRATA
+from fltp_flower.data.scene import HISTORICAL_STEPS as HIST
+
 ELLIPSE_STEPS = (9, 19, 29)  # t = 1 s, 2 s, 3 s into the future
-STRATA = ("E", "M", "H")
 
 
 def _rot(heading: float) -> np.ndarray:

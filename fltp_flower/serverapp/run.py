@@ -13,7 +13,7 @@ from flwr.app import ArrayRecord
 
 from fltp_flower.central import save_atomic
 from fltp_flower.config import RunConfig
-from fltp_flower.corpus import Corpus, ensure_manifest, open_corpus, samples
+from fltp_flower.corpus import Corpus, ensure_manifest, open_corpus, validation_samples
 from fltp_flower.data.manifest import Manifest, read_manifest
 from fltp_flower.models.registry import ModelFamily, model_family
 from fltp_flower.recording.mcap_log import RoundLog
@@ -74,9 +74,7 @@ def evaluation_set(state: RunState) -> tuple[list[dict], list[str]]:
         for seq_id in state.manifest.validation.get(stratum, []):
             ids.append(seq_id)
             strata.append(stratum)
-    got = samples(state.corpus, state.family, ids, "val")
-    kept = {s["seq_id"] for s in got} if got and "seq_id" in got[0] else set(ids)
-    return got, [s for i, s in zip(ids, strata) if i in kept]
+    return validation_samples(state.corpus, state.family, ids, strata)
 
 
 def save_round(server_round: int, arrays: ArrayRecord, strategy: Any, state: RunState,
@@ -90,7 +88,7 @@ def save_round(server_round: int, arrays: ArrayRecord, strategy: Any, state: Run
         model.load_state_dict(arrays.to_torch_state_dict())
         metrics = evaluate(state.family, model, val[0], cfg.batch_size, val[1])
         round_log.log("/fl/round/eval", {"round": server_round, "metrics": metrics})
-        record_round(state.recorder, state.family, model, val[0], val[1], server_round, metrics=metrics,
+        record_round(state.recorder, state.family, model, val[0], server_round, metrics=metrics,
                      rules=getattr(strategy, "last_rules", None) if server_round > 0 else None)
         print(f"[fltp] round {server_round}: " + " ".join(
             f"{k}={metrics[k]:.3f}" for k in ("minADE", "minFDE", "MR", "NLL")), flush=True)

@@ -6,12 +6,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from support.sample_data import AV2_DIR, SAMPLE_CSVS
 
 from fltp_flower.data.scene import NUM_STEPS, Scene
 
-SHARED_DATA = Path(__file__).resolve().parents[2] / ".." / "shared" / "data"
-ARGOVERSE_CSV_DIR = SHARED_DATA / "argoverse" / "forecasting_sample" / "data"
-AV2_DIR = SHARED_DATA / "av2"
+ARGOVERSE_CSV_DIR = SAMPLE_CSVS
 AV2_SCENARIO_DIR = AV2_DIR / "forecasting_scenarios" / "0a1e6f0a-1817-4a98-b02e-db8c9327d151"
 CSV_HEADER = "TIMESTAMP,TRACK_ID,OBJECT_TYPE,X,Y,CITY_NAME"
 

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from support.sample_data import SAMPLE_CSVS
 
 from fltp_flower.data import cache as cache_mod
 from fltp_flower.data.cache import FeatureCache
@@ -175,7 +176,6 @@ def test_two_processes_building_concurrently_do_the_work_once(tmp_path: Path) ->
     assert_matches(FeatureCache(tmp_path / "cache", "toy", "1", {}).get(paths), paths)
 
 
-SAMPLE_CSVS = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "argoverse" / "forecasting_sample" / "data"
 needs_csvs = pytest.mark.skipif(not SAMPLE_CSVS.is_dir(), reason="shared/data/argoverse sample CSVs not present")
 
 

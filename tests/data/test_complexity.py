@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from support.sample_data import SAMPLE_CSVS
 
 from fltp_flower.data.complexity import (
     METADATA_COLUMNS,
@@ -25,16 +26,6 @@ from fltp_flower.data.complexity import (
 )
 from fltp_flower.data.errors import DataError
 from fltp_flower.data.scene import NO_LANE, NUM_STEPS, LaneMap, Scene
-
-SAMPLE_CSVS = (
-    Path(__file__).resolve().parents[2]
-    / ".."
-    / "shared"
-    / "data"
-    / "argoverse"
-    / "forecasting_sample"
-    / "data"
-)
 
 
 def polyline(headings_deg: list[float], step: float = 1.0, start=(0.0, 0.0)) -> np.ndarray:

@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import itertools
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from support.sample_data import SAMPLE_CSVS
 
 from fltp_flower.data.errors import DataError
 from fltp_flower.data.hivt_features import (
@@ -247,7 +247,6 @@ def test_agent_fields_match_the_official_loop_on_random_scenes() -> None:
             np.testing.assert_allclose(s[key], ref[key], atol=1e-4, err_msg=key)
 
 
-SAMPLE_CSVS = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "argoverse" / "forecasting_sample" / "data"
 
 
 def test_make_loader_order_is_fixed_by_the_seed() -> None:

@@ -38,14 +38,14 @@ def _ask(context: Context, message_type: str, content: RecordDict) -> Message:
     return reply
 
 
-def _audit_metrics(reply: Message, num_scenes: int) -> None:
+def _audit_metrics(reply: Message) -> None:
     records = reply.content
     assert set(records.keys()) <= {"metrics", "arrays", "config"}
     for metrics in records.metric_records.values():
         assert len(metrics) <= 12  # a fixed handful of statistics, not one value per scene
         for key, value in metrics.items():
             if isinstance(value, list):
-                assert key in FEATURE_LISTS and len(value) == 4 != num_scenes, (key, value)
+                assert key in FEATURE_LISTS and len(value) == 4, (key, value)  # 4 features, not per scene
                 assert all(isinstance(v, float) and math.isfinite(v) for v in value)
             else:
                 assert isinstance(value, (int, float)) and not isinstance(value, bool), (key, value)
@@ -75,7 +75,7 @@ def test_every_reply_holds_only_weights_and_scalars() -> None:
     evaluate = _ask(context, P.EVALUATE, RecordDict({"arrays": arrays, "config": ConfigRecord({})}))
 
     for reply in (describe, complexity, values, train, evaluate):
-        _audit_metrics(reply, num_scenes)
+        _audit_metrics(reply)
         if reply is not describe:
             assert not reply.content.config_records  # only the describe reply names the city
         if reply is not train:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
 import subprocess
 import time
 from pathlib import Path
@@ -79,7 +80,7 @@ def test_down_stops_flower_processes_by_pid_and_spares_others(tmp_path: Path) ->
         (work / "pids" / "sn1.pid").write_text(f"{other.pid}\n")  # stale file, PID reused by someone else
         proc = _run(DEPLOY / "down.sh", "-w", work, "--timeout", "5", env=flower_env(tmp_path, tmp_path))
         assert proc.returncode == 0, proc.stderr
-        assert node.wait(timeout=10) is not None
+        assert node.wait(timeout=10) in (-signal.SIGTERM, -signal.SIGKILL)  # ended by a signal from down.sh
         assert other.poll() is None  # untouched
         assert not list((work / "pids").glob("*.pid"))
         assert "skip" in proc.stdout

@@ -160,7 +160,6 @@ def test_recording_holds_the_scenes_modes_and_metrics_the_model_produced(val, tm
             family,
             model,
             samples,
-            strata,
             rnd,
             metrics=metrics[rnd],
             rules={4: "loss", 7: "loss", 2: "random"} if rnd else {1: "random"},

@@ -17,18 +17,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from fltp_flower.models.graph_softmax import grouped_softmax
 from fltp_flower.models.hivt.ops import Dropout, dropout
-
-
-def segment_softmax(scores: torch.Tensor, index: torch.Tensor, num_segments: int) -> torch.Tensor:
-    """Softmax of scores [E, H] over the rows that share `index` [E] (PyG `softmax` semantics, incl. the 1e-16)."""
-    heads = scores.shape[1]
-    expanded = index.unsqueeze(-1).expand(-1, heads)
-    seg_max = scores.new_full((num_segments, heads), float("-inf"))
-    seg_max = seg_max.scatter_reduce(0, expanded, scores.detach(), reduce="amax", include_self=True)
-    exp = (scores - seg_max.index_select(0, index)).exp()
-    seg_sum = exp.new_zeros((num_segments, heads)).index_add_(0, index, exp)
-    return exp / (seg_sum.index_select(0, index) + 1e-16)
 
 
 def graph_attention(
@@ -52,7 +42,7 @@ def graph_attention(
     head_dim = dim // num_heads
     q = query.index_select(0, index).view(num_edges, num_heads, head_dim)
     scores = torch.einsum("ehd,ehd->eh", q, key.view(num_edges, num_heads, head_dim)) * head_dim**-0.5
-    alpha = dropout(segment_softmax(scores, index, num_targets), drop_p, training)
+    alpha = dropout(grouped_softmax(scores, index, num_targets), drop_p, training)
     messages = (value.view(num_edges, num_heads, head_dim) * alpha.unsqueeze(-1)).view(num_edges, dim)
     return query.new_zeros((num_targets, dim)).index_add_(0, index, messages)
 

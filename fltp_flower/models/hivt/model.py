@@ -8,7 +8,7 @@ position at the last historical step; pi are mode logits. The batch follows the 
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import dataclass, fields, replace
 from typing import Any
 
 import torch
@@ -107,9 +107,6 @@ class HiVT(nn.Module):
         if name not in PRESETS:
             raise ValueError(f"unknown HiVT preset {name!r}; choose one of {sorted(PRESETS)}")
         return cls(PRESETS[name], **overrides)
-
-    def hparams(self) -> dict[str, Any]:
-        return asdict(self.config)
 
     def forward(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
         cos, sin = rotation_cos_sin(batch)

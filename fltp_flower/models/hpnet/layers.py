@@ -11,6 +11,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from fltp_flower.models.graph_softmax import grouped_softmax
+
 
 def init_weights(module: nn.Module, generator: torch.Generator | None = None) -> None:
     """The official init: xavier-uniform Linear (zero bias), N(0, 0.02) Embedding, unit LayerNorm."""
@@ -39,16 +41,6 @@ class TwoLayerMLP(nn.Module):
 
     def forward(self, input: torch.Tensor) -> torch.Tensor:
         return self.mlp(input)
-
-
-def grouped_softmax(scores: torch.Tensor, index: torch.Tensor, num_groups: int) -> torch.Tensor:
-    """Softmax of `scores` (E, ...) over the edges sharing the same `index` (E,) entry (PyG semantics)."""
-    expand = index.view(-1, *([1] * (scores.dim() - 1))).expand_as(scores)
-    group_max = scores.new_full((num_groups, *scores.shape[1:]), float("-inf"))
-    group_max = group_max.scatter_reduce(0, expand, scores.detach(), reduce="amax", include_self=True)
-    exp = (scores - group_max.index_select(0, index)).exp()
-    denom = scores.new_zeros((num_groups, *scores.shape[1:])).index_add_(0, index, exp)
-    return exp / (denom.index_select(0, index) + 1e-16)
 
 
 class GraphAttention(nn.Module):

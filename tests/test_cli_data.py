@@ -1,0 +1,55 @@
+"""`fltp data partition` then `fltp data stats` on the built-in tiny city: the printed table and the heatmap
+agree with the manifest they were given."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pandas as pd
+import pytest
+from typer.testing import CliRunner
+
+from fltp_flower.cli import app
+from fltp_flower.corpus import metadata, open_corpus
+from fltp_flower.data.manifest import read_manifest
+from fltp_flower.data.partition import labels_by_id
+
+
+def test_partition_then_stats_print_and_draw_the_manifest(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("FLTP_DATA_HOME", str(tmp_path / "home"))
+    runner = CliRunner()
+    manifest_path, png = tmp_path / "m.json", tmp_path / "p.png"
+    made = runner.invoke(app, ["data", "partition", "synthetic:tiny", "--clients", "3", "--alpha", "0.5",
+                               "--val-size", "12", "-o", str(manifest_path)])
+    assert made.exit_code == 0, made.output
+    manifest = read_manifest(manifest_path)
+    sizes = json.loads(made.output.strip().splitlines()[-1])
+    assert {int(c): n for c, n in sizes.items()} == {c: len(v) for c, v in manifest.clients.items()}
+
+    shown = runner.invoke(app, ["data", "stats", str(manifest_path), "-o", str(png)])
+    assert shown.exit_code == 0, shown.output
+    stratum_of = labels_by_id(metadata(open_corpus("synthetic:tiny")))
+    rows = {int(line.split()[0]): line.split() for line in shown.output.splitlines() if line.split()[:1] and line.split()[0].isdigit()}
+    assert sorted(rows) == [0, 1, 2]
+    for cid, ids in manifest.clients.items():
+        want = [int((stratum_of.loc[ids] == s).sum()) for s in ("E", "M", "H")]
+        assert [int(x) for x in rows[cid][-4:]] == [len(ids), *want]
+    assert png.stat().st_size > 0 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temp file left beside it
+
+
+def test_train_central_then_evaluate_report_the_same_validation_metrics(tmp_path: Path,
+                                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("FLTP_DATA_HOME", str(tmp_path / "home"))
+    runner, out = CliRunner(), tmp_path / "central"
+    trained = runner.invoke(app, ["train-central", "--data", "synthetic:tiny", "--epochs", "1", "--batch-size", "16",
+                                  "--val-size", "12", "--threads", "1", "--out", str(out)])
+    assert trained.exit_code == 0, trained.output
+    last = pd.read_csv(out / "metrics.csv").iloc[-1]
+    shown = runner.invoke(app, ["evaluate", str(out / "best.pt"), "--data", "synthetic:tiny", "--val-size", "12"])
+    assert shown.exit_code == 0, shown.output
+    table = {line.split()[0]: line.split()[1:] for line in shown.output.splitlines() if len(line.split()) == 3}
+    for name in ("minADE", "minFDE", "minADE/E", "minADE/M", "minADE/H"):
+        assert float(table[name][0]) == pytest.approx(last[name], abs=1e-4), name
+    assert float(table["AU"][1]) == 1.0  # constant velocity: one mode, certain
