@@ -1,6 +1,6 @@
 """`fltp` — data preparation, centralized training and evaluation, visualisation.
 
-    fltp data generate|ingest|score|partition|stats   (scene data, SPEC §1, §5, §6)
+    fltp data generate|ingest|score|partition|stats|realism   (scene data, SPEC §1, §5, §6; docs/data.md)
     fltp train-central / fltp evaluate                (the paper's Centralized and "Client 0 w/o FL" rows)
     fltp viz ...                                      (recordings, curves, tables; see docs/recording.md)
 The federated run itself is `flwr run .` (README).
@@ -20,7 +20,7 @@ from fltp_flower.data.partition import PartitionError
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="FLTP on Flower: scene data, centralized training and evaluation, visualisation. "
                   "The federated run itself is `flwr run .` (see README).")
-data_app = typer.Typer(add_completion=False, no_args_is_help=True, help="Scene data: generate, ingest, score, partition.")
+data_app = typer.Typer(add_completion=False, no_args_is_help=True, help="Scene data: generate, ingest, score, partition, realism.")
 app.add_typer(data_app, name="data")
 
 DATA_HELP = "'synthetic:<tiny|default|large>[:<seed>]' or an Argoverse-format root (<root>/{train,val}/data/*.csv)"
@@ -103,6 +103,32 @@ def stats(manifest: Path, out: Path = typer.Option(Path("partition.png"), "-o"))
     typer.echo(client_strata(m, meta).to_string())
     save_figure(partition_figure(m, meta), out)
     typer.echo(f"heatmap: {out}")
+
+
+@data_app.command("realism")
+def realism(source: str = typer.Argument(..., help="'synthetic:<preset>[:<seed>]', an Argoverse root "
+                                         "(<root>/{train,val}/data/*.csv) or a folder of sequence CSVs"),
+            against: str | None = typer.Option(None, help="real v1.1 CSVs to compare with (a folder or root; "
+                                               "default: ../shared/data/argoverse/forecasting_sample/data beside "
+                                               "the repo); 'none' to skip"),
+            split: str = typer.Option("all", help="train, val or all (Argoverse roots only)"),
+            max_scenes: int = typer.Option(600, help="at most this many scenes per city (evenly spaced)"),
+            out: Path | None = typer.Option(None, help="write realism.md, realism.json and histogram PNGs here")
+            ) -> None:
+    """How realistic a data source is: jitter, speeds, manoeuvres, overlaps, fragments ... per city of SOURCE,
+    beside real Argoverse v1.1 (definitions: docs/data.md)."""
+    from fltp_flower.data.realism import default_against, realism_report
+
+    if split not in ("train", "val", "all"):
+        _fail(f"--split must be train, val or all, got {split!r}")
+    real = None if (against or "").lower() == "none" else (against or default_against())
+    report = realism_report(source, real, split=split, max_scenes=max_scenes)
+    typer.echo(report.markdown(), nl=False)
+    if out is not None:
+        written = report.write(out)
+        typer.echo(f"wrote {', '.join(p.name for p in written)} to {out}", err=True)
+    typer.echo(f"{sum(int(m['scenes']) for m in report.numbers.values())} scenes measured in "
+               f"{report.seconds:.1f} s", err=True)
 
 
 def _central_data(data: str, manifest: Path | None, client: int | None, val_size: int, seed: int):

@@ -3,7 +3,9 @@
 `open_corpus("synthetic:default")` generates the built-in city on first use; any other string is an
 Argoverse-format root (`<root>/{train,val}/data/*.csv`, optional `<root>/map_files/*.xml`). Derived files
 (metadata parquet, manifests, feature cache) live in a work folder under `data_home()`, never next to the data,
-and are built once under a file lock so that concurrent ClientApps share them safely.
+and are built once under a file lock so that concurrent ClientApps share them safely. The work folder is keyed
+by the data (synthetic.json's bytes, or the split folders' mtimes) and by `COMPLEXITY_VERSION`, so a change of
+the complexity rule gets fresh metadata, manifests and strata.
 """
 
 from __future__ import annotations
@@ -17,7 +19,8 @@ from pathlib import Path
 import pandas as pd
 
 from fltp_flower.config import data_home
-from fltp_flower.data.complexity import read_metadata, score_corpus, write_metadata
+from fltp_flower.data import complexity
+from fltp_flower.data.complexity import StaleMetadataError, read_metadata, score_corpus, write_metadata
 from fltp_flower.data.dataset import feature_cache, prepare_samples, read_scene
 from fltp_flower.data.errors import DataError
 from fltp_flower.data.files import atomic_write_text, file_lock
@@ -51,6 +54,12 @@ class Corpus:
         return iter_sequence_files(self.root, split) if folder.is_dir() else []
 
 
+def _version_tag() -> bytes:
+    """What of the code keys a work folder besides the data: the complexity rule's version (metadata,
+    manifests and strata derive from it), so files built under another rule are never reused."""
+    return f"|complexity-v{complexity.COMPLEXITY_VERSION}".encode()
+
+
 def open_corpus(data: str, progress: bool = False) -> Corpus:
     """The corpus named by a run config's `data` value ("synthetic:<preset>[:<seed>]" or a directory)."""
     if data.startswith(BUILTIN):
@@ -62,14 +71,14 @@ def open_corpus(data: str, progress: bool = False) -> Corpus:
         root = data_home() / f"synthetic-{preset}-seed{seed}"
         generate_dataset(root, preset, seed=seed, progress=progress)  # reuses a complete one; locked inside
         identity = (root / "synthetic.json").read_bytes()  # a regenerated dataset gets a fresh work folder
-        work = root / "fltp" / hashlib.sha1(identity).hexdigest()[:10]
+        work = root / "fltp" / hashlib.sha1(identity + _version_tag()).hexdigest()[:10]
         return Corpus(root, DataSource(str(root), "synthetic", preset, seed), work)
     root = Path(data).expanduser().resolve()
     if not (root / "train" / "data").is_dir():
         raise DataError(root, "not an Argoverse-format dataset root (expected <root>/train/data/*.csv)")
     # The split folders' mtimes change when files are added or removed: derived files are then rebuilt.
     stamps = [str(root)] + [str((root / s / "data").stat().st_mtime_ns) for s in SPLITS if (root / s / "data").is_dir()]
-    digest = hashlib.sha1("|".join(stamps).encode()).hexdigest()[:10]
+    digest = hashlib.sha1("|".join(stamps).encode() + _version_tag()).hexdigest()[:10]
     return Corpus(root, DataSource(str(root), "argoverse-v1"), data_home() / "work" / f"{root.name}-{digest}")
 
 
@@ -89,7 +98,10 @@ def metadata(corpus: Corpus, strict: bool = False) -> pd.DataFrame:
     path = corpus.work / "metadata.parquet"
     with file_lock(corpus.work / ".metadata.lock"):
         if path.exists():
-            return read_metadata(path)
+            try:
+                return read_metadata(path)
+            except StaleMetadataError:  # built under another complexity rule: rebuilt below, then replaced
+                pass
         failures: list[tuple[str, str]] = []
         report = corpus.work / "ingest-report.txt"
         try:

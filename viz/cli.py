@@ -119,5 +119,24 @@ def partition_cmd(
     typer.echo(f"wrote {out}")
 
 
+@viz_app.command("scenes")
+def scenes_cmd(
+    data: str = typer.Argument(..., help="'synthetic:<preset>' or an Argoverse-format root"),
+    out: Path = typer.Option(Path("scenes.png"), "-o", "--out"),
+    per_cell: int = typer.Option(2, min=1, help="scenes per city × stratum cell"),
+    seed: int = typer.Option(0, help="picks the scenes of each cell"),
+) -> None:
+    """Gallery of scenes: a row per city, columns E / M / H, map lanes, tracks and the focal agent's future."""
+    from fltp_flower.data.errors import DataError
+    from viz.scenes import gallery
+
+    try:
+        path = gallery(data, out, per_cell, seed)
+    except DataError as exc:
+        typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+        raise typer.Exit(2) from None
+    typer.echo(f"wrote {path}")
+
+
 if __name__ == "__main__":
     viz_app()

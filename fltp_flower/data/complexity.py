@@ -12,6 +12,20 @@ Choices the SPEC leaves open (written down here):
   interpolation), so q_9 = max κ; ρ = min{j : κ ≤ q_j} (the paper's 1-based formula minus one).
 - The time base of v is the fixed 4.9 s of 49 steps at 10 Hz, not the file's timestamps.
 - A focal track that is not valid at all 50 steps is bad input (DataError), as Argoverse guarantees it.
+- Left turns t follow the revised rule of SPEC §5 (`COMPLEXITY_VERSION` "2"), read to the letter:
+  - θ has 50 entries θ_0..θ_49, one per position. Heading samples come from net displacement: the anchor
+    starts at a = p_0; at step i = 1..49 a sample is taken when ‖p_i − a‖ ≥ 1.0 m (≥, not >): θ_i is the
+    direction atan2 of p_i − a and the anchor moves to p_i; otherwise θ_i = θ_{i−1}.
+  - θ_0 and every step before the first sample take the first sample's heading (back-fill); a track with no
+    sample at all (it never gets 1.0 m from p_0) has t = 0.
+  - θ is unwrapped over its 50 entries with np.unwrap's default period 2π (steps over π are folded).
+  - δ_i = θ_{i+10} − θ_i for i = 0..39; index i is turning when δ_i > 30° (strictly; counter-clockwise is
+    positive, so right turns never count).
+  - Two turning indices i < j belong to the same turn when j − i ≤ 10 (turning indices 3 and 13 are one
+    turn, 3 and 14 are two). The relation chains: a turn is a maximal sequence of turning indices whose
+    consecutive gaps are all ≤ 10, and t is the number of such turns.
+  - The 1.0 m test is exact floating point (no tolerance): a net displacement that rounds to just under
+    1.0 m is not a sample.
 """
 
 from __future__ import annotations
@@ -30,14 +44,17 @@ from fltp_flower.data.scene import NUM_STEPS, Scene
 FEATURE_NAMES = ("t", "v", "d", "lambda")
 SCALE = 9
 NUM_BINS = SCALE + 1
-HEADING_MIN_STEP_M = 0.1
-TURN_WINDOW = 10
+COMPLEXITY_VERSION = "2"  # bump when a feature rule changes: keys the work folder, tags metadata files
+HEADING_SAMPLE_M = 1.0  # a heading sample needs this net displacement (≥) from the previous sample's point
+TURN_WINDOW = 10  # δ_i = θ_{i+10} − θ_i: a 1 s window at 10 Hz
+TURN_MERGE_STEPS = 10  # turning indices at most this many steps apart belong to the same turn
 TURN_THRESHOLD_RAD = np.deg2rad(30.0)
 TRACK_DURATION_S = (NUM_STEPS - 1) * 0.1
 MAX_INTERSECTION_DIST_M = 100.0
 STRATUM_OF_RANK = np.array(["E"] * 3 + ["M"] * 4 + ["H"] * 3)
 METADATA_COLUMNS = ("seq_id", "city", "split", *FEATURE_NAMES, "kappa", "rank", "stratum", "source")
 TRAIN_SPLIT = "train"
+METADATA_VERSION_KEY = "fltp.complexity_version"  # parquet key-value metadata of a written metadata table
 
 
 def _focal_tracks(scenes: Sequence[Scene]) -> np.ndarray:
@@ -59,19 +76,46 @@ def _focal_tracks(scenes: Sequence[Scene]) -> np.ndarray:
     return tracks
 
 
+def sampled_headings(tracks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """((S, T) θ, not unwrapped; (S,) bool has a sample) of (S, T, 2) tracks, from net displacement.
+
+    Anchor a = p_0; at step i ≥ 1 a sample θ_i = atan2(p_i − a) is taken when ‖p_i − a‖ ≥ `HEADING_SAMPLE_M`
+    (then a = p_i), else θ_i = θ_{i−1}; θ_0 and the steps before the first sample take its heading. A Python
+    loop over the T − 1 steps, vectorised across scenes. A scene without a sample gets θ = 0 throughout.
+    """
+    tracks = np.asarray(tracks, np.float64)
+    num_scenes, num_steps = tracks.shape[:2]
+    theta = np.zeros((num_scenes, num_steps))
+    anchor = tracks[:, 0].copy()
+    current = np.zeros(num_scenes)
+    first = np.full(num_scenes, num_steps)  # step of the first sample; num_steps while there is none
+    for i in range(1, num_steps):
+        offset = tracks[:, i] - anchor
+        take = np.hypot(offset[:, 0], offset[:, 1]) >= HEADING_SAMPLE_M
+        current = np.where(take, np.arctan2(offset[:, 1], offset[:, 0]), current)
+        anchor[take] = tracks[take, i]
+        first[take & (first == num_steps)] = i
+        theta[:, i] = current
+    sampled = first < num_steps
+    fill = theta[np.arange(num_scenes), np.minimum(first, num_steps - 1)]  # 0 where there is no sample
+    theta = np.where(np.arange(num_steps) < first[:, None], fill[:, None], theta)
+    return theta, sampled
+
+
 def left_turns(tracks: np.ndarray) -> np.ndarray:
-    """(S,) int number of left turns of (S, T, 2) tracks (SPEC §5: 0.1 m heading hold, unwrap, 1 s window)."""
-    steps = np.diff(tracks, axis=1)  # (S, T-1, 2)
-    moving = np.linalg.norm(steps, axis=2) > HEADING_MIN_STEP_M
-    raw = np.arctan2(steps[..., 1], steps[..., 0])
-    positions = np.arange(steps.shape[1])
-    last_moving = np.maximum.accumulate(np.where(moving, positions, -1), axis=1)
-    first_moving = np.argmax(moving, axis=1)[:, None]
-    heading = np.take_along_axis(raw, np.where(last_moving < 0, first_moving, last_moving), axis=1)
-    heading = np.unwrap(heading, axis=1)
-    turning = (heading[:, TURN_WINDOW:] - heading[:, :-TURN_WINDOW]) > TURN_THRESHOLD_RAD  # (S, T-11)
-    runs = turning[:, 0].astype(np.int64) + (turning[:, 1:] & ~turning[:, :-1]).sum(axis=1)
-    return np.where(moving.any(axis=1), runs, 0)
+    """(S,) int64 number of left turns of (S, T, 2) tracks (SPEC §5, revised rule; see the module notes)."""
+    tracks = np.asarray(tracks, np.float64)
+    if tracks.shape[1] <= TURN_WINDOW:
+        return np.zeros(tracks.shape[0], np.int64)
+    theta, sampled = sampled_headings(tracks)
+    theta = np.unwrap(theta, axis=1)
+    turning = (theta[:, TURN_WINDOW:] - theta[:, :-TURN_WINDOW]) > TURN_THRESHOLD_RAD  # (S, 40): i = 0..39
+    index = np.arange(turning.shape[1])
+    never = -(TURN_MERGE_STEPS + 1)  # "no earlier turning index": far enough back to start a new turn at 0
+    last = np.maximum.accumulate(np.where(turning, index, never), axis=1)
+    previous = np.concatenate([np.full((turning.shape[0], 1), never), last[:, :-1]], axis=1)
+    starts = turning & (index - previous > TURN_MERGE_STEPS)  # a turning index with none within 10 before it
+    return np.where(sampled, starts.sum(axis=1), 0).astype(np.int64)
 
 
 def mean_speed(tracks: np.ndarray) -> np.ndarray:
@@ -276,14 +320,46 @@ def score_corpus(
     return meta[list(METADATA_COLUMNS)]
 
 
+class StaleMetadataError(DataError):
+    """A metadata table written under another `COMPLEXITY_VERSION` (or before versions were recorded)."""
+
+
 def write_metadata(meta: pd.DataFrame, path: str | Path) -> None:
-    """Write the metadata table as parquet, atomically (temp file in the same folder, then os.replace)."""
+    """Write the metadata table as parquet, atomically (temp file in the same folder, then os.replace), with
+    `COMPLEXITY_VERSION` in the file's key-value metadata under `METADATA_VERSION_KEY`."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = pa.Table.from_pandas(meta, preserve_index=False)
+    tags = dict(table.schema.metadata or {})
+    tags[METADATA_VERSION_KEY.encode()] = COMPLEXITY_VERSION.encode()
     with atomic_path(path, suffix=".parquet") as tmp:
-        meta.to_parquet(tmp, index=False)
+        pq.write_table(table.replace_schema_metadata(tags), tmp)
+
+
+def metadata_version(path: str | Path) -> str | None:
+    """The `COMPLEXITY_VERSION` a metadata parquet was written under (None when it records none);
+    DataError when the file is not readable parquet."""
+    import pyarrow.parquet as pq
+
+    try:
+        tags = pq.read_schema(path).metadata or {}
+    except Exception as exc:  # pyarrow raises several types for corrupt files
+        raise DataError(path, f"not a readable parquet metadata table ({exc})") from exc
+    value = tags.get(METADATA_VERSION_KEY.encode())
+    return None if value is None else value.decode(errors="replace")
 
 
 def read_metadata(path: str | Path) -> pd.DataFrame:
-    """Read a metadata table; DataError when the file is unreadable or lacks a column of `METADATA_COLUMNS`."""
+    """Read a metadata table; DataError when the file is unreadable or lacks a column of `METADATA_COLUMNS`;
+    StaleMetadataError (a DataError) when it was written under another `COMPLEXITY_VERSION` or none."""
+    version = metadata_version(path)
+    if version != COMPLEXITY_VERSION:
+        raise StaleMetadataError(
+            path,
+            f"metadata table was written under complexity version {version or '(none recorded)'}, "
+            f"this code is version {COMPLEXITY_VERSION}: rebuild it (fltp data score)",
+        )
     try:
         meta = pd.read_parquet(path)
     except Exception as exc:  # pyarrow raises several types for corrupt files

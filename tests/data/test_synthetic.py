@@ -270,10 +270,12 @@ def test_scene_tracks_are_argoverse_like(tiny_scenes):
         for scene in scenes:
             assert scene.valid[scene.agent_index].all() and scene.valid[scene.av_index].all()
             assert (scene.object_types == "AGENT").sum() == 1 and (scene.object_types == "AV").sum() == 1
-            np.testing.assert_allclose(np.diff(scene.timestamps), 0.1, atol=1e-6)
+            # 10 Hz with a few ms of jitter per timestamp (clipped to +-30 ms), as in the real v1.1 logs
+            np.testing.assert_allclose(np.diff(scene.timestamps), 0.1, atol=0.061)
             both = scene.valid[:, 1:] & scene.valid[:, :-1]
             step = np.linalg.norm(np.diff(scene.positions, axis=1), axis=2)[both]
-            assert step.max() < 4.0  # < 40 m/s, no teleports
+            # no teleports: < 10 m even where a fast track catches up after the tracker held it 3 steps
+            assert step.max() < 10.0
             fragments += int((~scene.valid.all(1)).sum())
     assert fragments > 0
 

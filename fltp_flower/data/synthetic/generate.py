@@ -27,13 +27,13 @@ from fltp_flower.data.synthetic.presets import Preset, get_preset
 from fltp_flower.data.synthetic.traffic import SimConfig, simulate
 from fltp_flower.data.synthetic.windows import SceneCutter
 
-GENERATOR_VERSION = "1"
+GENERATOR_VERSION = "2"  # city version 2: tracker noise, interaction, curved roads, parked cars
 SPLITS = ("train", "val")
 INFO_FILE = "synthetic.json"
 PROGRESS_FILE = ".synthetic-incomplete"  # present while a dataset is being written
 LOCK_FILE = ".synthetic.lock"
-MAX_VEHICLES = {"URBAN": 1800, "SUBURB": 900}  # vehicle slots at most; fewer for a sparse chunk
-WARMUP_S = 10.0
+MAX_VEHICLES = {"URBAN": 1200, "SUBURB": 900}  # moving-vehicle slots at most; fewer for a sparse chunk
+WARMUP_S = 8.0
 RECORD_BASE_S = 8.0  # + CityStyle.record_per_scene_s per scene: recorded simulation time of a chunk
 
 
@@ -120,10 +120,14 @@ def plan_chunks(preset: Preset, seed: int) -> list[ChunkSpec]:
     return chunks
 
 
-def chunk_scenes(spec: ChunkSpec, with_lanes: bool = True) -> list[Scene]:
+def chunk_scenes(spec: ChunkSpec, with_lanes: bool = True, noise: bool = True,
+                 stats: dict[str, int] | None = None) -> list[Scene]:
     """Simulate the chunk's city (more runs if one run yields too few windows) and cut `spec.n` scenes.
 
-    `with_lanes` False leaves `Scene.lanes` empty (the CSV writer does not need them)."""
+    `with_lanes` False leaves `Scene.lanes` empty (the CSV writer does not need them); `noise` False gives
+    ground-truth positions (the same scenes otherwise). `stats`, when given, is increased by the counts
+    "rejected_overlap" (windows dropped because two bodies overlap) and "holds" (bodies the simulation put
+    back to prevent an overlap)."""
     style, net, vector_map = CITY_STYLES[spec.city], city_network(spec.city), city_vector_map(spec.city)
     rng = np.random.default_rng(spec.seed_sequence)
     scenes: list[Scene] = []
@@ -139,13 +143,18 @@ def chunk_scenes(spec: ChunkSpec, with_lanes: bool = True) -> list[Scene]:
             max_vehicles=min(MAX_VEHICLES[spec.city], int(1.5 * expected) + 150),
             density=density,
             inflow=float(rng.uniform(*style.inflow_per_entry)),
+            parked_share=float(rng.uniform(*style.parked_share)),
         )
-        record = simulate(net, style, cfg, rng)
+        record, holds = simulate(net, style, cfg, rng, with_holds=True)
         offset = 1000.0 * (1 + 100 * SPLITS.index(spec.split) + spec.index) + 200.0 * run
         cutter = SceneCutter(
-            net, vector_map, record, cfg.max_vehicles, rng, time_offset=offset, with_lanes=with_lanes
+            net, vector_map, record, record.num_vehicles, rng, time_offset=offset, with_lanes=with_lanes,
+            noise=noise,
         )
         scenes += cutter.cut(spec.n - len(scenes), style.window_mix, set(), seq_ids[len(scenes) :])
+        if stats is not None:
+            stats["rejected_overlap"] = stats.get("rejected_overlap", 0) + cutter.rejected_overlap
+            stats["holds"] = stats.get("holds", 0) + holds
         run += 1
         if run >= 50:
             raise RuntimeError(
@@ -154,12 +163,14 @@ def chunk_scenes(spec: ChunkSpec, with_lanes: bool = True) -> list[Scene]:
     return scenes
 
 
-def generate_scenes(city: str, n: int, seed: int = 0, per_chunk: int = 300) -> list[Scene]:
-    """`n` scenes of `city` ("URBAN" or "SUBURB") in memory, seq ids 1..n; deterministic from `seed`."""
+def generate_scenes(city: str, n: int, seed: int = 0, per_chunk: int = 300, noise: bool = True,
+                    stats: dict[str, int] | None = None) -> list[Scene]:
+    """`n` scenes of `city` ("URBAN" or "SUBURB") in memory, seq ids 1..n; deterministic from `seed`.
+    `noise` False: ground-truth positions; `stats`: see `chunk_scenes`."""
     if city not in CITIES:
         raise ValueError(f"unknown synthetic city {city!r}; choose from {CITIES}")
     chunks = _city_chunks(city, "train", n, per_chunk, 1, seed)
-    return [scene for spec in chunks for scene in chunk_scenes(spec)]
+    return [scene for spec in chunks for scene in chunk_scenes(spec, noise=noise, stats=stats)]
 
 
 def _write_chunk(job: tuple[str, ChunkSpec]) -> tuple[str, str, int]:

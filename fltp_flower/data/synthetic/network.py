@@ -31,7 +31,13 @@ class RoadNetwork:
         stop_controlled: (L,) bool, connector entered from a stop sign.
         entry_rows: (E,) int64 lanes without predecessors (where vehicles enter the city).
         signal_cycle / signal_offset / signal_split: (J,) cycle length s, offset s, phase-0 green share.
-        sidewalks: (W, 2, 2) start and end point of each straight pedestrian path.
+        sidewalks: (W, 2, 2) start and end point of each straight pedestrian path (along the kerbs).
+        yield_controlled: (L,) bool, connector whose entrants give way without a full stop (roundabout
+            entries, slip lanes, minor merges).
+        kerb_slots: (P, 3) float64 [x, y, heading] where a vehicle may park beside the kerb (outside the
+            driving lanes, clear of junctions and of each other); kerb_lane: (P,) int64 the lane row the
+            slot lies beside (the outer lane), kerb_s: (P,) float64 the arc length on that lane.
+        crosswalks: (X, 2, 2) start and end point of each pedestrian crossing over a road arm.
     """
 
     city: str
@@ -52,6 +58,11 @@ class RoadNetwork:
     signal_offset: np.ndarray
     signal_split: np.ndarray
     sidewalks: np.ndarray
+    yield_controlled: np.ndarray
+    kerb_slots: np.ndarray
+    kerb_lane: np.ndarray
+    kerb_s: np.ndarray
+    crosswalks: np.ndarray
 
     @property
     def num_lanes(self) -> int:

@@ -22,9 +22,9 @@ class Preset:
 
 PRESETS: dict[str, Preset] = {
     "tiny": Preset("tiny", train_per_city=40, val_per_city=20, scenes_per_chunk=40),
-    "default": Preset("default", train_per_city=200, val_per_city=60, scenes_per_chunk=100),  # `flwr run .`
-    "medium": Preset("medium", train_per_city=600, val_per_city=150, scenes_per_chunk=150),
-    "large": Preset("large", train_per_city=10_000, val_per_city=2_000, scenes_per_chunk=400),
+    "default": Preset("default", train_per_city=200, val_per_city=60, scenes_per_chunk=200),  # `flwr run .`
+    "medium": Preset("medium", train_per_city=600, val_per_city=150, scenes_per_chunk=300),
+    "large": Preset("large", train_per_city=10_000, val_per_city=2_000, scenes_per_chunk=500),
 }
 
 

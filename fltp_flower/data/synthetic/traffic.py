@@ -1,9 +1,14 @@
-"""Vectorised traffic simulation on a `RoadNetwork`: IDM car-following, signals, stop signs, lane changes,
-random route choice at junctions, time-varying inflow, pedestrians walking sidewalks.
+"""Vectorised traffic simulation on a `RoadNetwork`: IDM car-following, signals, stop signs, give-way at
+conflict zones with gap acceptance, yielding to pedestrians on crosswalks, smooth lane changes, parked
+vehicles that pull out and vehicles that pull in, per-driver lateral offsets and corner cutting.
 
 One `simulate` call runs a whole city for warm-up + recording time; every per-step operation is a numpy
-array operation over all vehicle slots (no per-vehicle Python loop). Vehicle slots are reused: a vehicle
-that leaves the city frees its slot, and a newly entering vehicle gets a new, never reused track uid.
+array operation over all vehicle slots (no per-vehicle Python loop). A vehicle that leaves the city frees
+its slot; a newly entering vehicle gets a new, never reused track uid.
+
+No two bodies ever overlap: after every step the new vehicle boxes and pedestrian discs are checked
+(`bodies.overlapping`), and every body that would overlap another is put back where it was, standing
+(`_Traffic.step`), until none does. The yielding rules make such holds rare; they are the guarantee.
 """
 
 from __future__ import annotations
@@ -12,23 +17,35 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fltp_flower.data.synthetic.bodies import PEDESTRIAN_RADIUS, VEHICLE_LENGTH, VEHICLE_WIDTH, overlapping
 from fltp_flower.data.synthetic.cities import CityStyle
-from fltp_flower.data.synthetic.network import RoadNetwork
+from fltp_flower.data.synthetic.conflicts import conflicts_of
+from fltp_flower.data.synthetic.network import TURN_LEFT, TURN_RIGHT, RoadNetwork
 from fltp_flower.data.synthetic.pedestrians import Pedestrians
 
+__all__ = ["DT", "VEHICLE_LENGTH", "VEHICLE_WIDTH", "PEDESTRIAN_RADIUS", "SimConfig", "SimRecord", "simulate"]
+
 DT = 0.1  # s, Argoverse's 10 Hz
-VEHICLE_LENGTH = 4.5  # m, bumper-to-bumper gap = centre distance - this
 MIN_GAP = 2.0  # IDM s0, m
 AMBER = 4.0  # s of amber + all-red at the end of each green phase
-LATERAL_SPEED = 1.2  # m/s during a lane change
 STOP_WAIT = 1.5  # s a vehicle stands at a stop sign before it goes
 LANE_CHANGE_EVERY = 4  # steps between lane-change decisions (the attempt rate is scaled to match)
+ZONE_MARGIN = 0.8  # m kept clear before a conflict zone or crosswalk
+KERB_OFFSET = 2.85  # m from the outer lane's centre to a parked car's centre (lane_width / 2 + 1.1)
+PARK_RATE = 0.004  # per vehicle-second: a moving vehicle next to a free kerb slot decides to pull in
+PULL_OUT_RATE = 1.0 / 400.0  # per parked-vehicle-second
+PULL_OUT_S, PULL_OUT_SPEED = 2.5, 2.5  # a pull-out steers into the lane in this many s, creeping at most this fast
+PULL_IN_M = 5.0  # a pull-in steers to the kerb over its last this many m
+DEADLOCK_S = 20.0  # blocked this long: give-way rules are waived (zone occupancy still holds)
+STUCK_S = 90.0  # standing this long without moving at all: the vehicle leaves the simulation
 _KEY = 1.0e5  # sort key = lane * _KEY + s (lanes are shorter than this)
+HALF = VEHICLE_LENGTH / 2
 
 
 @dataclass(frozen=True)
 class SimConfig:
-    """One simulation run. `density` in vehicles per lane-km at start, `inflow` vehicles/s per entry lane."""
+    """One simulation run. `density` in vehicles per lane-km at start, `inflow` vehicles/s per entry lane,
+    `parked_share` of the kerb slots holding a parked car at start."""
 
     warmup_s: float
     record_s: float
@@ -36,6 +53,7 @@ class SimConfig:
     density: float
     inflow: float
     inflow_period_s: float = 90.0
+    parked_share: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -45,14 +63,24 @@ class SimRecord:
     Attributes:
         positions: (S, A, 2) float64 city-frame xy (0 where inactive).
         uid: (S, A) int64 track uid, -1 where the slot is inactive. Uids are never reused.
-        lane: (S, A) int32 lane row of a vehicle, -1 for pedestrians and inactive slots.
+        lane: (S, A) int32 lane row of a vehicle, -1 for pedestrians, parked vehicles and inactive slots.
+        heading: (S, A) float64 heading (rad) of each body (vehicles' boxes are VEHICLE_LENGTH x VEHICLE_WIDTH
+            around `positions`), 0 where inactive.
+        is_vehicle: (A,) bool, the slot holds vehicles (moving or parked); False for pedestrians.
         start_time: simulation time (s) of the first recorded step.
     """
 
     positions: np.ndarray
     uid: np.ndarray
     lane: np.ndarray
+    heading: np.ndarray
+    is_vehicle: np.ndarray
     start_time: float
+
+    @property
+    def num_vehicles(self) -> int:
+        """Vehicle slots (they come first; pedestrians after)."""
+        return int(np.asarray(self.is_vehicle).sum())
 
 
 def _density_field(net: RoadNetwork, rng: np.random.Generator, xy: np.ndarray) -> np.ndarray:
@@ -66,34 +94,67 @@ def _density_field(net: RoadNetwork, rng: np.random.Generator, xy: np.ndarray) -
     return field / field.mean()
 
 
+def _smooth(t: np.ndarray) -> np.ndarray:
+    """Cosine ease from 1 (t <= 0) to 0 (t >= 1): a lateral profile without kinks."""
+    return 0.5 * (1.0 + np.cos(np.pi * np.clip(t, 0.0, 1.0)))
+
+
 class _Traffic:
     """Mutable simulation state; arrays of length V (vehicle slots)."""
 
+    _STATE = (
+        "active", "parked", "uid", "lane", "s", "speed", "shift0", "lc_t", "lc_T", "next1", "next2",
+        "wait", "cooldown", "heading", "kerb", "park_slot", "hesitate", "blocked_s", "still_s",
+        "was_blocked",
+    )  # fmt: skip
+
     def __init__(self, net: RoadNetwork, style: CityStyle, cfg: SimConfig, rng: np.random.Generator) -> None:
         self.net, self.style, self.cfg, self.rng = net, style, cfg, rng
+        self.table = conflicts_of(net)
         n_l = net.num_lanes
         self.length = np.append(net.length, np.inf)  # index -1 (no lane) -> sentinel
         self.limit = np.append(net.speed_limit, np.inf)
         self.signal = np.append(net.signal_node, -1)
         self.phase = np.append(net.signal_phase, 0)
         self.stop = np.append(net.stop_controlled, False)
+        turn = net.lanes.turn_direction
+        self.is_junction = net.lanes.is_intersection
+        self.is_left = turn == TURN_LEFT
+        self.turn_sign = np.append(np.where(turn == TURN_LEFT, 1.0, np.where(turn == TURN_RIGHT, -1.0, 0.0)), 0.0)
         self.signal_offset = net.signal_offset + rng.uniform(0, net.signal_cycle)
-        v = cfg.max_vehicles
+        self.parked_at_start = np.flatnonzero(rng.random(net.kerb_slots.shape[0]) < cfg.parked_share)
+        v = self.slots = cfg.max_vehicles + self.parked_at_start.shape[0]  # moving vehicles + parked cars
         self.active = np.zeros(v, bool)
+        self.parked = np.zeros(v, bool)
         self.uid = np.full(v, -1, np.int64)
         self.lane = np.full(v, n_l, np.int64)
         self.s = np.zeros(v)
         self.speed = np.zeros(v)
-        self.offset = np.zeros(v)  # lateral offset (m, left positive) while changing lanes
+        self.shift0 = np.zeros(v)  # lateral offset (m, left +) at the start of a lane change / pull-out
+        self.lc_t = np.zeros(v)  # s since that start
+        self.lc_T = np.ones(v)  # its duration (s)
+        self.bias = np.zeros(v)  # the driver's own lateral offset in the lane (m)
+        self.cut = np.zeros(v)  # corner cutting (m toward the inside of a turn at its middle)
         self.next1 = np.full(v, -1, np.int64)
         self.next2 = np.full(v, -1, np.int64)
         self.factor = np.ones(v)
         self.headway = np.ones(v)
+        self.critical_gap = np.full(v, 4.0)
         self.wait = np.zeros(v)
         self.cooldown = np.zeros(v)
+        self.heading = np.zeros(v)
+        self.kerb = np.full(v, -1, np.int64)  # kerb slot a parked vehicle stands in
+        self.park_slot = np.full(v, -1, np.int64)  # kerb slot a vehicle is pulling into
+        self.hesitate = np.zeros(v)
+        self.blocked_s = np.zeros(v)
+        self.still_s = np.zeros(v)
+        self.was_blocked = np.zeros(v, bool)
+        self.slot_taken = np.zeros(net.kerb_slots.shape[0] + 1, bool)  # last entry: 'no slot' (-1)
+        self.kerb_s = np.append(net.kerb_s, np.inf)  # index -1 (no slot) -> inf
         self.next_uid = 1
         self.time = 0.0
         self.step_count = 0
+        self.holds = 0  # bodies put back by the overlap guarantee (diagnostic)
         entry_xy = net.points[net.entry_rows, 0]
         self.entry_rate = cfg.inflow * _density_field(net, rng, entry_xy)
         self.entry_phase = rng.uniform(0, 2 * np.pi, len(net.entry_rows))
@@ -109,38 +170,90 @@ class _Traffic:
         return np.where(rows >= 0, nxt, -1)
 
     def _new_drivers(self, slots: np.ndarray) -> None:
-        lo, hi = self.style.speed_factor
-        self.factor[slots] = self.rng.uniform(lo, hi, slots.shape[0])
-        self.headway[slots] = self.rng.uniform(*self.style.headway, slots.shape[0])
-        self.uid[slots] = self.next_uid + np.arange(slots.shape[0])
-        self.next_uid += int(slots.shape[0])
+        n, rng, style = slots.shape[0], self.rng, self.style
+        self.factor[slots] = rng.uniform(*style.speed_factor, n)
+        self.headway[slots] = rng.uniform(*style.headway, n)
+        self.critical_gap[slots] = rng.uniform(3.0, 6.0, n)
+        self.bias[slots] = np.clip(rng.normal(0.0, 0.25, n), -0.5, 0.5)
+        self.cut[slots] = rng.uniform(0.0, 0.9, n)
+        self.uid[slots] = self.next_uid + np.arange(n)
+        self.next_uid += n
         self.active[slots] = True
-        self.offset[slots] = 0.0
-        self.wait[slots] = 0.0
-        self.cooldown[slots] = 0.0
+        self.parked[slots] = False
+        self.kerb[slots] = -1
+        self.park_slot[slots] = -1
+        self.shift0[slots] = 0.0
+        self.lc_t[slots], self.lc_T[slots] = 0.0, 1.0
+        for name in ("wait", "cooldown", "hesitate", "blocked_s", "still_s"):
+            getattr(self, name)[slots] = 0.0
+        self.was_blocked[slots] = False
         self.next1[slots] = self._choose(self.lane[slots])
         self.next2[slots] = self._choose(self.next1[slots])
 
     def _populate(self) -> None:
-        """Initial vehicles: Poisson per lane from the density field, spaced >= 8 m on a lane."""
-        net, rng = self.net, self.rng
+        """Initial vehicles: Poisson per lane from the density field, spaced >= 8 m on a lane, then parked
+        cars in a share of the kerb slots; any that would overlap another body is left out."""
+        net, rng, cap = self.net, self.rng, self.cfg.max_vehicles
         mid = net.points[:, net.points.shape[1] // 2]
         mean = self.cfg.density * net.length / 1000.0 * _density_field(net, rng, mid)
-        counts = rng.poisson(mean)
-        lanes = np.repeat(np.arange(net.num_lanes), counts)
+        mean = np.where(net.lanes.is_intersection, 0.0, mean)  # nobody starts inside a junction
+        lanes = np.repeat(np.arange(net.num_lanes), rng.poisson(mean))
         s = rng.uniform(0, net.length[lanes])
         order = np.lexsort((s, lanes))
         lanes, s = lanes[order], s[order]
         keep = np.ones(lanes.shape[0], bool)
         keep[1:] = (lanes[1:] != lanes[:-1]) | (np.diff(s) > 8.0)
-        lanes, s = lanes[keep][: self.cfg.max_vehicles], s[keep][: self.cfg.max_vehicles]
+        parked = self.parked_at_start
+        lanes, s = lanes[keep][:cap], s[keep][:cap]
         slots = np.arange(lanes.shape[0])
         self.lane[slots], self.s[slots] = lanes, s
         self.speed[slots] = 0.5 * net.speed_limit[lanes]
         self._new_drivers(slots)
+        pslots = slots.shape[0] + np.arange(parked.shape[0])
+        self.lane[pslots] = net.kerb_lane[parked]
+        self._new_drivers(pslots)
+        self._park(pslots, parked)
+        self.heading = self._tangent_heading()
+        xy = self.positions()
+        pairs = self._overlap_keys(xy, self.heading, np.zeros((0, 2)))
+        while pairs.shape[0]:  # leave out one vehicle of an overlapping pair until none is left
+            first = pairs[:1] // self.slots
+            self.active[first] = False
+            self.uid[first] = -1
+            self.slot_taken[self.kerb[first]] = False
+            pairs = self._overlap_keys(xy, self.heading, np.zeros((0, 2)))
+        self.pairs = pairs  # overlapping pairs of the current state (kept empty from the first step on)
+        self.xy = self.positions()  # positions of the current state (updated by every step)
 
-    def positions(self) -> np.ndarray:
-        """(V, 2) xy of every slot (0 where inactive): centerline point at arc length s, plus the lateral offset."""
+    def _park(self, slots: np.ndarray, kerb: np.ndarray) -> None:
+        """Make vehicles `slots` stand in kerb slots `kerb` (the slot's lane row, arc length, kerb offset)."""
+        net = self.net
+        self.parked[slots] = True
+        self.kerb[slots] = kerb
+        self.slot_taken[kerb] = True
+        self.lane[slots] = net.kerb_lane[kerb]
+        self.s[slots] = net.kerb_s[kerb]
+        self.speed[slots] = 0.0
+        self.shift0[slots] = -KERB_OFFSET
+        self.lc_t[slots], self.lc_T[slots] = 0.0, np.inf  # the profile holds the kerb offset
+        self.bias[slots] = 0.0
+        self.park_slot[slots] = -1
+
+    def _shift(self) -> np.ndarray:
+        """(V,) lateral offset from the lane centerline: lane change / pull-out profile, driver bias, corner cut."""
+        lane = np.where(self.active, self.lane, -1)
+        profile = self.shift0 * _smooth(self.lc_t / self.lc_T)
+        pulling_in = self.park_slot >= 0
+        if pulling_in.any():
+            dist = self.kerb_s[self.park_slot] - self.s
+            profile = np.where(pulling_in, -KERB_OFFSET * _smooth(dist / PULL_IN_M), profile)
+        frac = np.clip(self.s / self.length[lane], 0.0, 1.0)
+        cut = self.cut * np.sin(np.pi * frac) * self.turn_sign[lane]
+        moving = ~self.parked
+        return profile + np.where(moving, self.bias * (1 - np.abs(self.turn_sign[lane])) + cut, 0.0)
+
+    def _frame(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Centerline point, unit tangent and arc-length spacing at each slot's (lane, s)."""
         net = self.net
         lane = np.where(self.active, self.lane, 0)
         spacing = net.spacing[lane]
@@ -148,9 +261,17 @@ class _Traffic:
         seg = np.clip(u.astype(np.int64), 0, net.points.shape[1] - 2)
         t = np.clip(u - seg, 0.0, 1.0)[:, None]
         p0, p1 = net.points[lane, seg], net.points[lane, seg + 1]
-        tangent = (p1 - p0) / spacing[:, None]
+        return p0 + t * (p1 - p0), (p1 - p0) / spacing[:, None], spacing
+
+    def _tangent_heading(self) -> np.ndarray:
+        _, tangent, _ = self._frame()
+        return np.where(self.active, np.arctan2(tangent[:, 1], tangent[:, 0]), 0.0)
+
+    def positions(self) -> np.ndarray:
+        """(V, 2) xy of every slot (0 where inactive): centerline point at arc length s plus the lateral shift."""
+        base, tangent, _ = self._frame()
         left = np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)
-        xy = p0 + t * (p1 - p0) + left * self.offset[:, None]
+        xy = base + left * self._shift()[:, None]
         return np.where(self.active[:, None], xy, 0.0)
 
     def _green(self) -> np.ndarray:
@@ -161,38 +282,155 @@ class _Traffic:
         g0 = net.signal_split * (cycle - 2 * AMBER)
         return np.stack([tau < g0, (tau >= g0 + AMBER) & (tau < cycle - AMBER)], axis=1)
 
-    # --- one step -----------------------------------------------------------------------------------
-    def step(self) -> None:
-        net, style, rng = self.net, self.style, self.rng
-        n_l = net.num_lanes
-        lane_key = np.where(self.active, self.lane, n_l)
-        key = lane_key * _KEY + self.s
-        order = np.argsort(key, kind="stable")
-        s_lane, s_pos, s_speed, s_key = lane_key[order], self.s[order], self.speed[order], key[order]
-        n_veh = order.shape[0]
-        # first (lowest s) vehicle of every lane; the extra last entry (index -1 = no lane) has none
-        lanes = np.arange(n_l)
-        first = np.minimum(np.searchsorted(s_lane, lanes), n_veh - 1)
-        has = s_lane[first] == lanes
-        first_s = np.append(np.where(has, s_pos[first], np.inf), np.inf)
-        first_v = np.append(np.where(has, s_speed[first], 0.0), 0.0)
+    def _overlap_keys(self, xy: np.ndarray, heading: np.ndarray, peds: np.ndarray) -> np.ndarray:
+        """Sorted int64 keys i * N + j of overlapping body pairs; bodies are vehicle slots 0..V-1, then
+        pedestrians V.. (N = V + Q)."""
+        v = xy.shape[0]
+        live = np.flatnonzero(self.active)
+        all_xy = np.concatenate([xy[live], peds])
+        all_h = np.concatenate([heading[live], np.zeros(peds.shape[0])])
+        is_veh = np.concatenate([np.ones(live.shape[0], bool), np.zeros(peds.shape[0], bool)])
+        pairs = overlapping(all_xy, all_h, is_veh)
+        index = np.concatenate([live, v + np.arange(peds.shape[0])])
+        return np.unique(index[pairs[:, 0]] * (v + peds.shape[0]) + index[pairs[:, 1]])
 
-        # leader on the same lane, else the first vehicle one or two lanes ahead on the planned route
-        same = np.zeros(n_veh, bool)
-        same[:-1] = s_lane[1:] == s_lane[:-1]
-        gap_sorted = np.full(n_veh, np.inf)
-        gap_sorted[:-1] = np.where(same[:-1], s_pos[1:] - s_pos[:-1], np.inf)
-        lead_sorted = np.zeros(n_veh)
-        lead_sorted[:-1] = np.where(same[:-1], s_speed[1:], 0.0)
-        gap, lead_v = np.empty(n_veh), np.empty(n_veh)
-        gap[order], lead_v[order] = gap_sorted, lead_sorted
-        to_end = self.length[np.where(self.active, self.lane, -1)] - self.s
-        ahead1 = to_end + first_s[self.next1]
-        ahead2 = to_end + self.length[self.next1] + first_s[self.next2]
-        use1 = ~np.isfinite(gap) & np.isfinite(ahead1)
-        use2 = ~np.isfinite(gap) & ~use1 & np.isfinite(ahead2)
-        gap = np.where(use1, ahead1, np.where(use2, ahead2, gap)) - VEHICLE_LENGTH
-        lead_v = np.where(use1, first_v[self.next1], np.where(use2, first_v[self.next2], lead_v))
+    # --- route entries for queries on lanes -------------------------------------------------------
+    def _entries(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Sorted (key, speed, slot, lane) of every moving vehicle on its lane and projected onto its next
+        two planned lanes (s minus the length still ahead of it), so zone and leader queries see vehicles
+        that are about to arrive."""
+        moving = np.flatnonzero(self.active & ~self.parked)
+        lane, s = self.lane[moving], self.s[moving]
+        n1, n2 = self.next1[moving], self.next2[moving]
+        s1 = s - self.length[lane]
+        s2 = s1 - self.length[np.where(n1 >= 0, n1, -1)]
+        ok1, ok2 = n1 >= 0, (n1 >= 0) & (n2 >= 0)
+        # a vehicle changing lanes still blocks the lane it leaves while it is mostly in it
+        profile = self.shift0[moving] * _smooth(self.lc_t[moving] / self.lc_T[moving])
+        origin = np.where(profile < 0, self.net.right_row[lane], self.net.left_row[lane])
+        ok0 = (np.abs(profile) > 1.2) & (origin >= 0) & (self.kerb[moving] < 0)
+        lanes = np.concatenate([lane, n1[ok1], n2[ok2], origin[ok0]])
+        pos = np.concatenate([s, s1[ok1], s2[ok2], s[ok0]])
+        slots = np.concatenate([moving, moving[ok1], moving[ok2], moving[ok0]])
+        key = lanes * _KEY + pos
+        order = np.argsort(key, kind="stable")
+        return key[order], self.speed[slots[order]], slots[order], lanes[order]
+
+    def _zone_state(
+        self, keys: np.ndarray, speeds: np.ndarray, lanes: np.ndarray, lane: np.ndarray, enter: np.ndarray,
+        leave: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Per zone (lane, [enter, leave]): is a body in it, and the time to arrival of the nearest one before it."""
+        lo = lane * _KEY + enter - HALF - ZONE_MARGIN
+        hi = lane * _KEY + leave + HALF + ZONE_MARGIN
+        i0 = np.searchsorted(keys, lo, side="left")
+        i1 = np.searchsorted(keys, hi, side="right")
+        occupied = i1 > i0
+        before = np.maximum(i0 - 1, 0)
+        has = (i0 > 0) & (lanes[before] == lane) if keys.shape[0] else np.zeros(lane.shape[0], bool)
+        dist = lo - keys[before] if keys.shape[0] else np.full(lane.shape[0], np.inf)
+        tta = np.where(has, dist / np.maximum(speeds[before] if keys.shape[0] else 1.0, 0.5), np.inf)
+        return occupied, tta
+
+    def _yield_gap(self, keys, speeds, lanes, crossing_busy: np.ndarray) -> np.ndarray:
+        """(V,) distance to the nearest line the vehicle must stop at for a conflict zone or a crosswalk."""
+        t, v = self.table, self.slots
+        gap = np.full(v, np.inf)
+        route = np.stack([self.lane, self.next1, self.next2], axis=1)  # (V, 3)
+        route = np.where(self.active[:, None] & ~self.parked[:, None], route, -1)
+        ahead = np.zeros((v, 3))
+        ahead[:, 1] = self.length[np.where(route[:, 0] >= 0, route[:, 0], -1)]
+        ahead[:, 2] = ahead[:, 1] + self.length[np.where(route[:, 1] >= 0, route[:, 1], -1)]
+        own_s = self.s[:, None] - ahead  # (V, 3) position projected onto each route lane
+        reach = np.maximum(30.0, 5.0 * self.speed)
+        blocked_any = np.zeros(v, bool)
+        if t.lane.shape[0]:
+            occ, tta = self._zone_state(keys, speeds, lanes, t.other, t.other_enter, t.other_leave)
+            rows = t.rows_of_lane[np.maximum(route, 0)]  # (V, 3, C)
+            rows = np.where((route >= 0)[..., None], rows, -1)
+            veh, k, c = np.nonzero(rows >= 0)
+            r = rows[veh, k, c]
+            dist = t.enter[r] - HALF - ZONE_MARGIN - own_s[veh, k]
+            near = (dist >= 0) & (dist < reach[veh])
+            veh, k, r, dist = veh[near], k[near], r[near], dist[near]
+            # a junction is not entered while a zone inside it is blocked ("don't block the box"); only a
+            # permissive left turn moves up to the zone where it gives way to oncoming traffic
+            entry = -own_s[veh, k] - HALF - 0.3
+            box = (k >= 1) & self.is_junction[t.lane[r]] & (entry >= 0) & ~(t.yields[r] & self.is_left[t.lane[r]])
+            line = np.where(box, np.minimum(entry, dist), dist)
+            own_tta = dist / np.maximum(self.speed[veh], 0.5)
+            clear = (dist + t.leave[r] - t.enter[r] + VEHICLE_LENGTH) / np.maximum(self.speed[veh], 2.0)
+            need = np.maximum(self.critical_gap[veh], clear + 1.0)
+            waived = self.blocked_s[veh] > DEADLOCK_S
+            give_way = t.yields[r] & (tta[r] < need) & ~waived
+            first = t.first_come[r] & (tta[r] < np.minimum(own_tta, 6.0)) & ~waived
+            block = occ[r] | give_way | first
+            stop_dist = np.where(block, line, np.inf)
+            np.minimum.at(gap, veh, stop_dist)
+            blocked_any[veh[block]] = True
+        if t.walk_lane.shape[0] and crossing_busy.any():
+            rows = t.walk_rows_of_lane[np.maximum(route, 0)]
+            rows = np.where((route >= 0)[..., None], rows, -1)
+            veh, k, c = np.nonzero(rows >= 0)
+            r = rows[veh, k, c]
+            dist = t.walk_enter[r] - HALF - ZONE_MARGIN - own_s[veh, k]
+            block = (dist >= 0) & (dist < reach[veh]) & crossing_busy[t.walk_crossing[r]]
+            np.minimum.at(gap, veh[block], dist[block])
+            blocked_any[veh[block]] = True
+        # hesitation: a driver released from a wait takes a moment before moving off
+        released = self.was_blocked & ~blocked_any & (self.speed < 0.5)
+        self.hesitate[released] = self.rng.uniform(0.2, 1.5, int(released.sum()))
+        self.was_blocked = blocked_any
+        hold = (self.hesitate > 0) & ~blocked_any
+        self.hesitate = np.maximum(self.hesitate - DT, 0.0)
+        gap = np.where(hold, np.minimum(gap, 0.0), gap)
+        self.blocked_s = np.where(blocked_any & (self.speed < 0.5), self.blocked_s + DT, 0.0)
+        return gap
+
+    def crossing_clear(self, keys: np.ndarray, speeds: np.ndarray, lanes: np.ndarray) -> np.ndarray:
+        """(X,) may a pedestrian step onto each crosswalk now (no vehicle in it or arriving within 4 s)."""
+        t = self.table
+        n_x = self.net.crosswalks.shape[0]
+        ok = np.ones(n_x, bool)
+        if t.walk_lane.shape[0] == 0:
+            return ok
+        occ, tta = self._zone_state(keys, speeds, lanes, t.walk_lane, t.walk_enter, t.walk_leave)
+        busy = occ | (tta < 4.0)
+        ok[t.walk_crossing[busy]] = False
+        return ok
+
+    # --- one step -----------------------------------------------------------------------------------
+    def step(self, peds: Pedestrians | None = None) -> None:
+        """Advance 0.1 s. `peds`: the pedestrians sharing the roads (None: nobody walks)."""
+        if peds is None:
+            peds = self._nobody = getattr(self, "_nobody", None) or Pedestrians(
+                self.net, 0.0, np.random.default_rng(0), first_uid=10**9
+            )
+        net, style, rng = self.net, self.style, self.rng
+        before = {name: getattr(self, name).copy() for name in self._STATE}
+        old_xy = self.xy
+        keys, speeds, slots, lanes = self._entries()
+        peds.step(DT, self.crossing_clear(keys, speeds, lanes))
+
+        # leader: the first entry ahead on the current lane, else on the next, else on the one after (others'
+        # projections included, so a vehicle about to merge in front is followed)
+        lane = np.where(self.active & ~self.parked, self.lane, -1)
+        n_v = self.slots
+        gap, lead_v = np.full(n_v, np.inf), np.zeros(n_v)
+        to_end = self.length[lane] - self.s
+        own_proj = (self.s, -to_end, -to_end - self.length[self.next1])
+        if keys.shape[0]:
+            for route_lane, own in zip((lane, self.next1, self.next2), own_proj):
+                probe = np.where(route_lane >= 0, route_lane * _KEY + own + 1e-6, -np.inf)
+                idx = np.minimum(np.searchsorted(keys, probe, side="right"), keys.shape[0] - 1)
+                dist = keys[idx] - route_lane * _KEY - own
+                take = (
+                    (route_lane >= 0) & (lanes[idx] == route_lane) & (slots[idx] != np.arange(n_v))
+                    & (dist > 0) & ~np.isfinite(gap)
+                )
+                gap = np.where(take, dist, gap)
+                lead_v = np.where(take, speeds[idx], lead_v)
+        gap = gap - VEHICLE_LENGTH
 
         # red lights and stop signs as a standing obstacle at the stop line
         green = np.vstack([self._green(), np.ones((1, 2), bool)])
@@ -205,6 +443,10 @@ class _Traffic:
         stop_gap = np.minimum(
             stop_gap, np.where(red2 & (line2 > can_stop) | self.stop[self.next2], line2, np.inf)
         )
+        yield_gap = self._yield_gap(keys, speeds, lanes, peds.crossing_busy())
+        yield_gap = np.where(yield_gap > can_stop * 0.5, yield_gap, np.inf)  # committed: cannot stop in time
+        park_gap = np.where(self.park_slot >= 0, self.kerb_s[self.park_slot] - self.s, np.inf)
+        stop_gap = np.minimum(np.minimum(stop_gap, yield_gap), park_gap)
         lead_v = np.where(stop_gap < gap, 0.0, lead_v)
         gap = np.minimum(gap, stop_gap)
         self.wait = np.where(
@@ -213,74 +455,181 @@ class _Traffic:
 
         # IDM with a desired speed that anticipates slower lanes ahead
         b = style.comfort_decel
-        v0 = self.limit[np.where(self.active, self.lane, -1)] * self.factor
+        v0 = self.limit[lane] * self.factor
         v0 = np.minimum(v0, np.sqrt((self.limit[self.next1] * self.factor) ** 2 + 2 * b * to_end))
         v0 = np.minimum(
             v0,
             np.sqrt((self.limit[self.next2] * self.factor) ** 2 + 2 * b * (to_end + self.length[self.next1])),
         )
+        v0 = np.where(self.park_slot >= 0, np.minimum(v0, 6.0), v0)
+        pulling_out = (self.shift0 == -KERB_OFFSET) & (self.lc_t < self.lc_T) & ~self.parked
+        v0 = np.where(pulling_out, np.minimum(v0, PULL_OUT_SPEED), v0)
         v0 = np.maximum(v0, 0.5)
         v = self.speed
         s_star = MIN_GAP + np.maximum(
             0.0, v * self.headway + v * (v - lead_v) / (2 * np.sqrt(style.max_accel * b))
         )
         acc = style.max_accel * (1 - (v / v0) ** 4 - (s_star / np.maximum(gap, 0.1)) ** 2)
-        acc = np.clip(acc + rng.normal(0.0, 0.15, n_veh) * (v > 0.5), -9.0, style.max_accel)
+        acc = np.clip(acc + rng.normal(0.0, 0.15, v.shape[0]) * (v > 0.5), -8.0, style.max_accel)
         v_new = np.maximum(v + acc * DT, 0.0)
-        advance = np.minimum(v_new * DT, np.maximum(gap - 0.5, 0.0))
-        self.speed = np.where(self.active, advance / DT, 0.0)
-        self.s = self.s + np.where(self.active, advance, 0.0)
-        self.offset = np.sign(self.offset) * np.maximum(np.abs(self.offset) - LATERAL_SPEED * DT, 0.0)
+        moving = self.active & ~self.parked
+        advance = np.where(moving, np.minimum(v_new * DT, np.maximum(gap - 0.3, 0.0)), 0.0)
+        self.speed = advance / DT
+        self.s = self.s + advance
+        self.lc_t = self.lc_t + DT
         self.cooldown -= DT
 
         if self.step_count % LANE_CHANGE_EVERY == 0:
-            self._change_lanes(s_lane, s_pos, s_speed, s_key, gap)
+            self._change_lanes(keys, lanes, gap)
+            self._kerb_moves(keys, lanes)
+        self._arrive_parked()
         self._advance_lanes()
-        self._spawn(first_s)
+        self._spawn()
+        self._guarantee(before, old_xy, peds)
+        self.still_s = np.where(self.active & ~self.parked & (self.speed < 0.05), self.still_s + DT, 0.0)
+        stuck = np.flatnonzero(self.still_s > STUCK_S)
+        self._remove(stuck)
         self.time += DT
         self.step_count += 1
 
-    def _change_lanes(self, s_lane, s_pos, s_speed, s_key, gap) -> None:
+    def _guarantee(self, before: dict[str, np.ndarray], old_xy: np.ndarray, peds: Pedestrians) -> None:
+        """Put back every body of a new overlapping pair (standing where it was) until no pair is new; the
+        state before the step had only `self.pairs`, so this ends at the latest with every body put back."""
+        v = self.slots
+        n = v + peds.count
+        while True:
+            xy = self.positions()
+            moved = np.linalg.norm(xy - old_xy, axis=1) > 0.02
+            heading = np.where(moved, np.arctan2(xy[:, 1] - old_xy[:, 1], xy[:, 0] - old_xy[:, 0]), self.heading)
+            fresh = self.active & ~before["active"]
+            if fresh.any():
+                heading = np.where(fresh, self._tangent_heading(), heading)
+            pairs = self._overlap_keys(xy, heading, peds.positions())
+            new = pairs[~np.isin(pairs, self.pairs)]
+            if new.shape[0] == 0:
+                self.heading = np.where(self.active, heading, 0.0)
+                self.pairs = pairs
+                self.xy = xy
+                return
+            members = np.unique(np.concatenate([new // n, new % n]))
+            self.holds += int(members.shape[0])
+            cars, walkers = members[members < v], members[members >= v] - v
+            for name in self._STATE:
+                getattr(self, name)[cars] = before[name][cars]
+            self.speed[cars] = 0.0
+            self.heading[cars] = before["heading"][cars]
+            peds.hold(walkers)
+
+    def _remove(self, slots: np.ndarray) -> None:
+        if slots.shape[0] == 0:
+            return
+        self.active[slots] = False
+        self.uid[slots] = -1
+        self.lane[slots] = self.net.num_lanes
+        self.speed[slots] = 0.0
+        freed = self.park_slot[slots]
+        self.slot_taken[freed[freed >= 0]] = False
+        self.park_slot[slots] = -1
+
+    def _change_lanes(self, keys: np.ndarray, lanes: np.ndarray, gap: np.ndarray) -> None:
         net, rng = self.net, self.rng
         lane = np.where(self.active, self.lane, 0)
         left, right = net.left_row[lane], net.right_row[lane]
         blocked = (gap < 30.0) & (self.speed < 0.8 * net.speed_limit[lane] * self.factor)
-        rate = np.where(blocked, 0.4, self.style.lane_change_rate)
+        # before a junction drivers move to the lane their turn leaves from
+        approach = net.lanes.is_intersection[np.maximum(self.next2, 0)] & (self.next2 >= 0)
+        rate = np.where(blocked, 0.4, np.where(approach, 0.12, self.style.lane_change_rate))
         want = (
             self.active
+            & ~self.parked
+            & (self.park_slot < 0)
             & ((left >= 0) | (right >= 0))
-            & (np.abs(self.offset) < 1e-6)
+            & (self.lc_t >= self.lc_T)
             & (self.cooldown <= 0)
             & (net.length[lane] - self.s > 8.0)
             & (self.speed > 1.0)
+            & ~net.lanes.is_intersection[lane]
             & (rng.random(lane.shape[0]) < rate * DT * LANE_CHANGE_EVERY)
         )
         go_left = (left >= 0) & ((right < 0) | (rng.random(lane.shape[0]) < 0.5))
         cand = np.flatnonzero(want)
-        if cand.shape[0] == 0:
+        if cand.shape[0] == 0 or keys.shape[0] == 0:
             return
         target = np.where(go_left[cand], left[cand], right[cand])
         s = self.s[cand]
-        pos = np.searchsorted(s_key, target * _KEY + s)
-        n = s_lane.shape[0]
-        lead_ok = pos < n
-        lead_ok[lead_ok] = s_lane[pos[lead_ok]] == target[lead_ok]
-        lead_gap = np.where(lead_ok, s_pos[np.minimum(pos, n - 1)] - s, np.inf) - VEHICLE_LENGTH
-        foll_ok = pos > 0
-        foll_ok[foll_ok] = s_lane[pos[foll_ok] - 1] == target[foll_ok]
-        foll_gap = np.where(foll_ok, s - s_pos[np.maximum(pos - 1, 0)], np.inf) - VEHICLE_LENGTH
-        foll_v = np.where(foll_ok, s_speed[np.maximum(pos - 1, 0)], 0.0)
+        pos = np.searchsorted(keys, target * _KEY + s)
+        n = keys.shape[0]
+        lead_ok = (pos < n) & (lanes[np.minimum(pos, n - 1)] == target)
+        lead_gap = np.where(lead_ok, keys[np.minimum(pos, n - 1)] - target * _KEY - s, np.inf) - VEHICLE_LENGTH
+        foll_ok = (pos > 0) & (lanes[np.maximum(pos - 1, 0)] == target)
+        foll_gap = np.where(foll_ok, s - (keys[np.maximum(pos - 1, 0)] - target * _KEY), np.inf) - VEHICLE_LENGTH
         v = self.speed[cand]
-        ok = (lead_gap > 3.0 + 0.6 * v) & (foll_gap > 3.0 + 0.8 * foll_v) & (lead_gap > gap[cand] + 5.0)
+        ok = (lead_gap > 3.0 + 0.6 * v) & (foll_gap > 4.0 + 1.0 * v) & ((lead_gap > gap[cand] + 5.0) | approach[cand])
         cand, target, moved_left = cand[ok], target[ok], go_left[cand][ok]
+        self.shift0[cand] = self._shift()[cand] + np.where(moved_left, -1.0, 1.0) * 3.5
         self.lane[cand] = target
-        self.offset[cand] = np.where(moved_left, -1.0, 1.0) * 3.5
+        self.lc_t[cand] = 0.0
+        self.lc_T[cand] = rng.uniform(3.0, 5.5, cand.shape[0])
         self.cooldown[cand] = 8.0
         self.next1[cand] = self._choose(target)
         self.next2[cand] = self._choose(self.next1[cand])
 
+    def _kerb_moves(self, keys: np.ndarray, lanes: np.ndarray) -> None:
+        """Parked cars pull out into a clear lane; a few moving cars pull into a free kerb slot ahead."""
+        net, rng = self.net, self.rng
+        if net.kerb_slots.shape[0] == 0 or keys.shape[0] == 0:
+            return
+        every = DT * LANE_CHANGE_EVERY
+        n = keys.shape[0]
+        out = np.flatnonzero(self.parked & (rng.random(self.parked.shape[0]) < PULL_OUT_RATE * every))
+        if out.shape[0]:
+            lane, s = self.lane[out], self.s[out]
+            i0 = np.searchsorted(keys, lane * _KEY + s - 35.0)
+            i1 = np.searchsorted(keys, lane * _KEY + s + 10.0)
+            clear = i1 == i0
+            out = out[clear]
+            self.slot_taken[self.kerb[out]] = False
+            self.parked[out] = False
+            self.kerb[out] = -1
+            self.shift0[out], self.lc_t[out] = -KERB_OFFSET, 0.0
+            self.lc_T[out] = PULL_OUT_S
+            self.next1[out] = self._choose(self.lane[out])
+            self.next2[out] = self._choose(self.next1[out])
+        # pull in: a kerb slot beside the current lane row, 12-30 m ahead, free
+        cand = np.flatnonzero(
+            self.active & ~self.parked & (self.park_slot < 0) & (self.lc_t >= self.lc_T) & (self.speed < 12.0)
+            & (self.speed > 2.0) & (rng.random(self.active.shape[0]) < PARK_RATE * every)
+        )
+        if cand.shape[0] == 0:
+            return
+        order = np.argsort(net.kerb_lane, kind="stable")
+        kl, ks = net.kerb_lane[order], net.kerb_s[order]
+        lane, s = self.lane[cand], self.s[cand]
+        j = np.searchsorted(kl * _KEY + ks, lane * _KEY + s + 12.0)
+        j = np.minimum(j, kl.shape[0] - 1)
+        slot = order[j]
+        rear = order[np.maximum(j - 1, 0)]
+        rear_free = (j == 0) | (kl[np.maximum(j - 1, 0)] != lane) | (ks[j] - ks[np.maximum(j - 1, 0)] > 8.0)
+        rear_free |= ~self.slot_taken[rear]
+        ok = (kl[j] == lane) & (ks[j] - s < 30.0) & ~self.slot_taken[slot] & rear_free
+        cand, slot = cand[ok], slot[ok]
+        slot, first = np.unique(slot, return_index=True)
+        cand = cand[first]
+        self.park_slot[cand] = slot
+        self.slot_taken[slot] = True
+
+    def _arrive_parked(self) -> None:
+        arrived = np.flatnonzero(
+            (self.park_slot >= 0) & (self.kerb_s[self.park_slot] - self.s < 0.4) & (self.speed < 0.5)
+        )
+        if arrived.shape[0]:
+            kerb = self.park_slot[arrived]
+            self._park(arrived, kerb)
+
     def _advance_lanes(self) -> None:
-        over = np.flatnonzero(self.active & (self.s >= self.net.length[np.where(self.active, self.lane, 0)]))
+        over = np.flatnonzero(
+            self.active & ~self.parked & (self.s >= self.net.length[np.where(self.active, self.lane, 0)])
+        )
         if over.shape[0] == 0:
             return
         self.s[over] -= self.net.length[self.lane[over]]
@@ -289,47 +638,63 @@ class _Traffic:
         self.next2[over] = self._choose(self.next1[over])
         self.wait[over] = 0.0
         gone = over[self.lane[over] < 0]
-        self.active[gone] = False
-        self.uid[gone] = -1
-        self.lane[gone] = self.net.num_lanes
-        self.speed[gone] = 0.0
+        self._remove(gone)
 
-    def _spawn(self, first_s: np.ndarray) -> None:
+    def _spawn(self) -> None:
         net, rng = self.net, self.rng
         entries = net.entry_rows
+        keys, _, _, lanes = self._entries()
+        i0 = np.searchsorted(keys, entries * _KEY - 1e3)
+        first_key = keys[np.minimum(i0, keys.shape[0] - 1)] if keys.shape[0] else np.full(entries.shape[0], np.inf)
+        on_lane = (lanes[np.minimum(i0, lanes.shape[0] - 1)] == entries) if keys.shape[0] else np.zeros(entries.shape[0], bool)
+        first_s = np.where(on_lane, first_key - entries * _KEY, np.inf)
         wave = 1.0 + 0.6 * np.sin(2 * np.pi * self.time / self.cfg.inflow_period_s + self.entry_phase)
         arrive = rng.random(entries.shape[0]) < self.entry_rate * wave * DT
-        lanes = entries[arrive & (first_s[entries] > 15.0)]
-        free = np.flatnonzero(~self.active)[: lanes.shape[0]]
-        lanes = lanes[: free.shape[0]]
+        pick = arrive & (first_s > 15.0)
+        lanes_new, room = entries[pick], first_s[pick]
+        if lanes_new.shape[0]:  # nobody enters onto a spot another body is on (junction exits, crossings)
+            live = self.xy[self.active]
+            start = net.points[lanes_new, 0]
+            near = np.linalg.norm(start[:, None] - live[None], axis=2).min(axis=1, initial=np.inf)
+            lanes_new, room = lanes_new[near > 6.0], room[near > 6.0]
+        free = np.flatnonzero(~self.active)[: lanes_new.shape[0]]
+        lanes_new, room = lanes_new[: free.shape[0]], room[: free.shape[0]]
         if free.shape[0] == 0:
             return
-        self.lane[free], self.s[free] = lanes, 0.0
+        self.lane[free], self.s[free] = lanes_new, 0.0
         self._new_drivers(free)
-        self.speed[free] = np.minimum(
-            0.9 * net.speed_limit[lanes] * self.factor[free], np.sqrt(np.maximum(first_s[lanes] - 10.0, 0.0))
-        )
+        self.speed[free] = np.minimum(0.9 * net.speed_limit[lanes_new] * self.factor[free], np.sqrt(np.maximum(room - 10.0, 0.0)))
+
+    def record_lane(self) -> np.ndarray:
+        return np.where(self.active & ~self.parked, self.lane, -1)
 
 
-def simulate(net: RoadNetwork, style: CityStyle, cfg: SimConfig, rng: np.random.Generator) -> SimRecord:
-    """Run warm-up then record every step (10 Hz) for `cfg.record_s` seconds."""
+def simulate(net: RoadNetwork, style: CityStyle, cfg: SimConfig, rng: np.random.Generator,
+             with_holds: bool = False) -> SimRecord | tuple[SimRecord, int]:
+    """Run warm-up then record every step (10 Hz) for `cfg.record_s` seconds; with `with_holds` also the
+    number of bodies put back to prevent an overlap."""
     traffic = _Traffic(net, style, cfg, rng)
     peds = Pedestrians(net, style.pedestrians_per_sidewalk, rng, first_uid=10**9)
     for _ in range(round(cfg.warmup_s / DT)):
-        traffic.step()
-        peds.step(DT)
+        traffic.step(peds)
     steps = round(cfg.record_s / DT)
-    v, q = cfg.max_vehicles, peds.s.shape[0]
+    v, q = traffic.slots, peds.count
     positions = np.zeros((steps, v + q, 2))
     uid = np.full((steps, v + q), -1, np.int64)
     lane = np.full((steps, v + q), -1, np.int32)
+    heading = np.zeros((steps, v + q))
     start = traffic.time
     for k in range(steps):
-        positions[k, :v] = traffic.positions()
+        positions[k, :v] = traffic.xy
         positions[k, v:] = peds.positions()
+        heading[k, :v] = traffic.heading
+        heading[k, v:] = peds.heading()
         uid[k, :v] = traffic.uid
         uid[k, v:] = peds.uid
-        lane[k, :v] = np.where(traffic.active, traffic.lane, -1)
-        traffic.step()
-        peds.step(DT)
-    return SimRecord(positions=positions, uid=uid, lane=lane, start_time=start)
+        lane[k, :v] = traffic.record_lane()
+        traffic.step(peds)
+    is_vehicle = np.arange(v + q) < v
+    record = SimRecord(
+        positions=positions, uid=uid, lane=lane, heading=heading, is_vehicle=is_vehicle, start_time=start
+    )
+    return (record, traffic.holds) if with_holds else record

@@ -1,0 +1,581 @@
+"""How realistic a scene source is beside real Argoverse v1.1 sequences (`fltp data realism`).
+
+Every measure runs the same code on both sources. Tracks are smoothed with `scipy.signal.savgol_filter`
+(window 11 steps = 1.1 s, polyorder 3, per axis) on each contiguous valid run of at least 11 steps; shorter
+runs have no smoothed position, velocity or acceleration. Definitions of every measure: docs/data.md,
+"Realism measures".
+
+API: `scene_stats(scene)` (one scene's raw numbers), `collect(scenes)` (a group's samples: arrays, for
+histograms), `summarise(samples)` / `measure(scenes)` (a group's measures, `dict[str, float]`),
+`realism_table(groups)` (the table as a DataFrame of formatted cells), `realism_report(...)` (the command).
+Shapes: N tracks, T = 50 steps.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+import sys
+import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TextIO
+
+import numpy as np
+import pandas as pd
+from scipy.signal import savgol_filter
+
+from fltp_flower.data.errors import DataError
+from fltp_flower.data.scene import HISTORICAL_STEPS, NUM_STEPS, Scene
+
+SG_WINDOW = 11  # steps (1.1 s)
+SG_ORDER = 3
+DT = 0.1  # s between steps
+STILL_RADIUS_M = 1.0  # "standing still" / "static": never farther than this from the first position
+SLOW_MPS = 1.0  # nearly stationary (mean speed), and the least speed with a meaningful heading
+TURN_DEG = 30.0  # future manoeuvre: left above +30°, right below -30°
+MOVING_MPS = 3.0  # interaction: both tracks this fast; apparent overlap: tracks that ever drive this fast
+INTERACTION_M = 2.0
+OVERLAP_M = 1.5
+MIN_CLOSE_STEPS = 3  # consecutive steps (0.3 s)
+STATIC_MIN_STEPS = 10
+REAL_LABEL = "real v1.1"
+LEGEND = (f"Smoothing: scipy.signal.savgol_filter, window {SG_WINDOW} steps ({SG_WINDOW * DT:.1f} s), polyorder "
+          f"{SG_ORDER}, per axis, on contiguous valid runs of >= {SG_WINDOW} steps; shares are fractions of 1; "
+          "percentiles are over scenes unless the row says otherwise.")
+_MANOEUVRES = ("left", "right", "straight", "stationary")
+
+
+# ----------------------------------------------------------------------------------------------- smoothing
+@functools.cache
+def sg_operators(length: int) -> np.ndarray:
+    """(3, L, L) linear operators of `savgol_filter` on a run of L >= 11 steps: H[d] @ x is the smoothed
+    position (d=0), velocity in m/s (d=1) and acceleration in m/s² (d=2) of x (L,) — exactly savgol_filter's
+    output, edges (mode "interp") included."""
+    eye = np.eye(length)
+    return np.stack([savgol_filter(eye, SG_WINDOW, SG_ORDER, deriv=d, delta=DT, axis=0) for d in range(3)])
+
+
+def valid_runs(valid: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Contiguous True runs of `valid` (N, T): (R,) track rows, (R,) first steps, (R,) lengths, row-major."""
+    n, t = valid.shape
+    padded = np.zeros((n, t + 2), np.int8)
+    padded[:, 1:-1] = valid
+    step = np.diff(padded, axis=1)
+    rows, starts = np.nonzero(step == 1)
+    _, stops = np.nonzero(step == -1)
+    return rows, starts, stops - starts
+
+
+@dataclass(frozen=True)
+class Smoothed:
+    """Savitzky–Golay estimates of every track, NaN off the valid runs of >= 11 steps.
+
+    Attributes:
+        position: (N, T, 2) m. velocity: (N, T, 2) m/s. acceleration: (N, T, 2) m/s².
+        covered: (N, T) bool, True where the step lies on a run of >= 11 valid steps.
+        runs: (N,) int, number of valid runs of each track (a track with a gap has more than one).
+    """
+
+    position: np.ndarray
+    velocity: np.ndarray
+    acceleration: np.ndarray
+    covered: np.ndarray
+    runs: np.ndarray
+
+
+def smooth_tracks(positions: np.ndarray, valid: np.ndarray) -> Smoothed:
+    """Smooth positions (N, T, 2) on the valid runs (valid (N, T)) of >= 11 steps, one matmul per distinct
+    run length."""
+    n, t = valid.shape
+    out = np.full((3, n, t, 2), np.nan)
+    rows, starts, lengths = valid_runs(valid)
+    long = lengths >= SG_WINDOW
+    for length in np.unique(lengths[long]):
+        pick = long & (lengths == length)
+        r = rows[pick][:, None]
+        steps = starts[pick][:, None] + np.arange(length)  # (R, L)
+        x = positions[r, steps].transpose(1, 0, 2).reshape(length, -1)  # (L, R*2)
+        y = (sg_operators(int(length)).reshape(3 * length, length) @ x).reshape(3, length, -1, 2)
+        out[:, r, steps] = y.transpose(0, 2, 1, 3)  # (3, R, L, 2)
+    return Smoothed(out[0], out[1], out[2], ~np.isnan(out[0, ..., 0]), np.bincount(rows, minlength=n))
+
+
+# ------------------------------------------------------------------------------------------ one scene
+def _jitter(positions: np.ndarray, sm: Smoothed) -> np.ndarray:
+    """(N,) per-axis RMS of raw minus smoothed positions over the covered steps (NaN: no run of >= 11)."""
+    res = np.where(sm.covered[..., None], positions - np.nan_to_num(sm.position), 0.0)
+    count = sm.covered.sum(1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(count > 0, np.sqrt((res**2).sum((1, 2)) / (2 * count)), np.nan)
+
+
+def _net_heading_change(velocity: np.ndarray) -> float:
+    """Net change (rad, + = left/counter-clockwise) of the unwrapped heading of velocity (K, 2) over its
+    samples faster than 1 m/s, first to last; NaN with fewer than two such samples."""
+    fast = velocity[np.hypot(velocity[:, 0], velocity[:, 1]) > SLOW_MPS]
+    if len(fast) < 2:
+        return math.nan
+    heading = np.unwrap(np.arctan2(fast[:, 1], fast[:, 0]))
+    return float(heading[-1] - heading[0])
+
+
+def constant_velocity_errors(xy: np.ndarray, valid: np.ndarray) -> tuple[float, float]:
+    """(ADE, FDE) in m of the project's constant-velocity baseline for one track (xy (T, 2), valid (T,)).
+
+    The same definition as `hivt_features.constant_velocity_prediction` + `models.metrics` (the
+    "constant-velocity" row of `fltp evaluate`): velocity = difference of the last two valid historical
+    positions over their step gap, extrapolated from the step-19 position; ADE = mean L2 error over the
+    valid future steps, FDE = L2 error at the last valid one. NaN when step 19, a second historical step or
+    every future step is missing (the project cannot score such a track either).
+    """
+    hist = np.flatnonzero(valid[:HISTORICAL_STEPS])
+    future = np.flatnonzero(valid[HISTORICAL_STEPS:])
+    if len(hist) < 2 or hist[-1] != HISTORICAL_STEPS - 1 or len(future) == 0:
+        return math.nan, math.nan
+    last, prev = hist[-1], hist[-2]
+    velocity = (xy[last] - xy[prev]) / (last - prev)
+    ahead = (future + 1)[:, None]
+    errors = np.hypot(*(xy[last] + velocity * ahead - xy[HISTORICAL_STEPS + future]).T)
+    return float(errors.mean()), float(errors[-1])
+
+
+def _close_pairs(positions: np.ndarray, valid: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray,
+                                                                                   np.ndarray]:
+    """Pairs i < j of tracks whose valid-position bounding boxes come within `radius` (the prefilter), with
+    their (P, T) centre distances at the steps where both are valid (inf elsewhere)."""
+    x, y = positions[..., 0], positions[..., 1]
+    lo_x, hi_x = np.where(valid, x, np.inf).min(1), np.where(valid, x, -np.inf).max(1)
+    lo_y, hi_y = np.where(valid, y, np.inf).min(1), np.where(valid, y, -np.inf).max(1)
+    near = ((lo_x[:, None] - radius <= hi_x[None, :]) & (lo_x[None, :] - radius <= hi_x[:, None])
+            & (lo_y[:, None] - radius <= hi_y[None, :]) & (lo_y[None, :] - radius <= hi_y[:, None]))
+    i, j = np.nonzero(np.triu(near, k=1))
+    d = np.hypot(*(positions[i] - positions[j]).transpose(2, 0, 1))
+    return i, j, np.where(valid[i] & valid[j], d, np.inf)
+
+
+def _any_consecutive(mask: np.ndarray, k: int = MIN_CLOSE_STEPS) -> bool:
+    """Whether any row of mask (P, T) has k consecutive True steps."""
+    if mask.shape[0] == 0:
+        return False
+    run = mask[:, : mask.shape[1] - k + 1].copy()
+    for shift in range(1, k):
+        run &= mask[:, shift : mask.shape[1] - k + 1 + shift]
+    return bool(run.any())
+
+
+def pair_flags(positions: np.ndarray, valid: np.ndarray, sm: Smoothed) -> tuple[bool, bool]:
+    """(interaction, apparent overlap) of one scene (positions (N, T, 2), valid (N, T)).
+
+    Interaction: two tracks both faster than 3 m/s (smoothed) at the same steps, centres < 2 m apart for >= 3
+    consecutive such steps. Apparent overlap: two vehicle tracks (smoothed speed ever > 3 m/s) with centres
+    < 1.5 m apart for >= 3 consecutive steps. Centres are the raw positions.
+    """
+    i, j, dist = _close_pairs(positions, valid, INTERACTION_M)
+    speed = np.hypot(sm.velocity[..., 0], sm.velocity[..., 1])  # NaN off runs: comparisons are False
+    moving = speed > MOVING_MPS
+    with np.errstate(invalid="ignore"):
+        vehicle = np.where(sm.covered, speed, -np.inf).max(1) > MOVING_MPS
+    interaction = _any_consecutive((dist < INTERACTION_M) & moving[i] & moving[j])
+    both = vehicle[i] & vehicle[j]
+    overlap = _any_consecutive(dist[both] < OVERLAP_M)
+    return interaction, overlap
+
+
+def scene_stats(scene: Scene) -> dict[str, float | np.ndarray]:
+    """One scene's raw numbers: scalars (focal measures NaN unless the focal track is valid at all 50 steps)
+    and per-OTHERS-track arrays (keys `others_*`)."""
+    pos, valid = scene.positions, scene.valid
+    sm = smooth_tracks(pos, valid)
+    jitter = _jitter(pos, sm)
+    a, av = scene.agent_index, scene.av_index
+    others = np.flatnonzero(scene.object_types == "OTHERS")
+    out: dict[str, float | np.ndarray] = {"tracks": float(len(np.unique(scene.track_ids))),
+                                          "others_tracks": float(len(others)), "av_jitter": float(jitter[av])}
+
+    focal_full = bool(valid[a].all())
+    out["focal_complete"] = float(focal_full)
+    focal = dict.fromkeys(("focal_jitter", "focal_still", "focal_mean_speed", "focal_acc", "focal_heading",
+                           "cv_ade", "cv_fde"), math.nan)
+    manoeuvre = ""
+    if focal_full:
+        s, v, acc = sm.position[a], sm.velocity[a], sm.acceleration[a]
+        focal["focal_jitter"] = float(jitter[a])
+        focal["focal_still"] = float(np.hypot(*(s - s[0]).T).max() <= STILL_RADIUS_M)
+        focal["focal_mean_speed"] = float(np.hypot(*np.diff(s, axis=0).T).sum() / ((NUM_STEPS - 1) * DT))
+        focal["focal_acc"] = float(np.median(np.hypot(*acc.T)))
+        focal["focal_heading"] = abs(math.degrees(_net_heading_change(v)))
+        focal["cv_ade"], focal["cv_fde"] = constant_velocity_errors(pos[a], valid[a])
+        end_obs, end_fut = HISTORICAL_STEPS - 1, NUM_STEPS - 1
+        if min(np.hypot(*v[end_obs]), np.hypot(*v[end_fut])) < SLOW_MPS:
+            manoeuvre = "stationary"
+        else:
+            turn = math.degrees(_net_heading_change(v[end_obs:]))
+            manoeuvre = "left" if turn > TURN_DEG else "right" if turn < -TURN_DEG else "straight"
+    out.update(focal)
+    for name in _MANOEUVRES:
+        out[f"manoeuvre_{name}"] = float(manoeuvre == name) if focal_full else math.nan
+
+    out["interaction"], out["overlap"] = map(float, pair_flags(pos, valid, sm))
+
+    # OTHERS: distance to the AV, jitter, static share, fragments, gaps
+    both = valid[others] & valid[av]
+    d_av = np.hypot(*(pos[others] - pos[av]).transpose(2, 0, 1))
+    out["others_max_dist_av"] = float(d_av[both].max()) if both.any() else math.nan
+    out["others_jitter"] = jitter[others][~np.isnan(jitter[others])]
+    count = valid[others].sum(1)
+    est = np.where(sm.covered[others][..., None], sm.position[others], pos[others])  # smoothed, else raw
+    first = est[np.arange(len(others)), np.argmax(valid[others], axis=1)]
+    drift = np.where(valid[others], np.hypot(*(est - first[:, None]).transpose(2, 0, 1)), 0.0)
+    out["others_static"] = (drift.max(1, initial=0.0) <= STILL_RADIUS_M)[count >= STATIC_MIN_STEPS].astype(float)
+    out["others_valid_steps"] = count.astype(float)
+    out["others_gap"] = (sm.runs[others] > 1).astype(float)
+
+    # timestamps and held positions
+    out["timestamp_std_ms"] = float(np.std(np.diff(scene.timestamps) * 1000.0))
+    pairs = valid[:, 1:] & valid[:, :-1]
+    held = pairs & (pos[:, 1:] == pos[:, :-1]).all(-1)
+    out["focal_held"], out["focal_steps"] = float(held[a].sum()), float(pairs[a].sum())
+    out["others_held"], out["others_steps"] = float(held[others].sum()), float(pairs[others].sum())
+    return out
+
+
+# ---------------------------------------------------------------------------------------------- a group
+def collect(scenes: Iterable[Scene]) -> dict[str, np.ndarray]:
+    """A group's samples: each scalar of `scene_stats` as an (S,) array over the S scenes, each per-track
+    array concatenated over the scenes."""
+    rows = [scene_stats(s) for s in scenes]
+    if not rows:
+        return {}
+    return {k: (np.concatenate([r[k] for r in rows]) if isinstance(rows[0][k], np.ndarray)
+                else np.array([r[k] for r in rows], dtype=float)) for k in rows[0]}
+
+
+def _pct(x: np.ndarray, q: float) -> float:
+    x = x[~np.isnan(x)]
+    return float(np.percentile(x, q)) if x.size else math.nan
+
+
+def _mean(x: np.ndarray) -> float:
+    x = x[~np.isnan(x)]
+    return float(x.mean()) if x.size else math.nan
+
+
+def _ratio(num: np.ndarray, den: np.ndarray) -> float:
+    return float(num.sum() / den.sum()) if den.sum() > 0 else math.nan
+
+
+def summarise(samples: Mapping[str, np.ndarray]) -> dict[str, float]:
+    """A group's measures from its `collect` samples (names as in `TABLE_ROWS`; NaN where undefined)."""
+    if not samples:
+        return {"scenes": 0.0}
+    s = samples
+    fragments = s["others_valid_steps"][s["others_valid_steps"] < NUM_STEPS]
+    out = {
+        "scenes": float(len(s["tracks"])),
+        "focal_complete": _mean(s["focal_complete"]),
+        "focal_jitter_p50": _pct(s["focal_jitter"], 50), "focal_jitter_p90": _pct(s["focal_jitter"], 90),
+        "others_jitter_p50": _pct(s["others_jitter"], 50), "av_jitter_p50": _pct(s["av_jitter"], 50),
+        "focal_still": _mean(s["focal_still"]),
+        "focal_nearly_stationary": _mean(np.where(np.isnan(s["focal_mean_speed"]), np.nan,
+                                                  s["focal_mean_speed"] < SLOW_MPS)),
+        **{f"focal_mean_speed_p{q}": _pct(s["focal_mean_speed"], q) for q in (10, 50, 90)},
+        **{f"focal_acc_p{q}": _pct(s["focal_acc"], q) for q in (50, 90)},
+        **{f"focal_heading_p{q}": _pct(s["focal_heading"], q) for q in (50, 90)},
+        **{f"manoeuvre_{m}": _mean(s[f"manoeuvre_{m}"]) for m in _MANOEUVRES},
+        "cv_ade": _mean(s["cv_ade"]), "cv_fde": _mean(s["cv_fde"]),
+        "tracks_p50": _pct(s["tracks"], 50), "tracks_p90": _pct(s["tracks"], 90),
+        "others_tracks_p50": _pct(s["others_tracks"], 50),
+        "interaction": _mean(s["interaction"]), "overlap": _mean(s["overlap"]),
+        "others_static": _mean(s["others_static"]),
+        "others_max_dist_av_p50": _pct(s["others_max_dist_av"], 50),
+        "others_max_dist_av_p90": _pct(s["others_max_dist_av"], 90),
+        "fragment_share": _mean(s["others_valid_steps"] < NUM_STEPS) if len(s["others_valid_steps"]) else math.nan,
+        "fragment_length_p50": _pct(fragments, 50),
+        "gap_share": _mean(s["others_gap"]),
+        "timestamp_std_ms_p50": _pct(s["timestamp_std_ms"], 50),
+        "focal_held": _ratio(s["focal_held"], s["focal_steps"]),
+        "others_held": _ratio(s["others_held"], s["others_steps"]),
+    }
+    return out
+
+
+def measure(scenes: Iterable[Scene]) -> dict[str, float]:
+    """A group's measures (see `summarise`)."""
+    return summarise(collect(scenes))
+
+
+# (row label, measure keys shown in its cell, separated by " / ")
+TABLE_ROWS: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("scenes", ("scenes",)),
+    ("focal valid at all 50 steps (share)", ("focal_complete",)),
+    ("focal jitter, m (p50 / p90)", ("focal_jitter_p50", "focal_jitter_p90")),
+    ("OTHERS jitter, m (p50 over tracks)", ("others_jitter_p50",)),
+    ("AV jitter, m (p50)", ("av_jitter_p50",)),
+    ("focal standing still 5 s (share)", ("focal_still",)),
+    ("focal nearly stationary, mean speed < 1 m/s (share)", ("focal_nearly_stationary",)),
+    ("focal mean speed, m/s (p10 / p50 / p90)", ("focal_mean_speed_p10", "focal_mean_speed_p50",
+                                                 "focal_mean_speed_p90")),
+    ("focal acceleration magnitude, m/s² (p50 / p90)", ("focal_acc_p50", "focal_acc_p90")),
+    ("focal abs. heading change over 5 s, deg (p50 / p90)", ("focal_heading_p50", "focal_heading_p90")),
+    ("future manoeuvre (left / right / straight / stationary)", tuple(f"manoeuvre_{m}" for m in _MANOEUVRES)),
+    ("constant-velocity ADE / FDE, m (mean)", ("cv_ade", "cv_fde")),
+    ("λ: track ids per scene (p50 / p90)", ("tracks_p50", "tracks_p90")),
+    ("OTHERS tracks per scene (p50)", ("others_tracks_p50",)),
+    ("interaction: moving tracks < 2 m for 0.3 s (share of scenes)", ("interaction",)),
+    ("apparent overlap: vehicles < 1.5 m for 0.3 s (share of scenes)", ("overlap",)),
+    ("static OTHERS, >= 10 steps (share of tracks)", ("others_static",)),
+    ("OTHERS max distance to AV, m (p50 / p90)", ("others_max_dist_av_p50", "others_max_dist_av_p90")),
+    ("OTHERS fragments, < 50 steps (share of tracks)", ("fragment_share",)),
+    ("fragment length, steps (p50 over fragments)", ("fragment_length_p50",)),
+    ("OTHERS tracks with a gap (share)", ("gap_share",)),
+    ("timestamp step std, ms (p50)", ("timestamp_std_ms_p50",)),
+    ("held positions, focal / OTHERS (share of steps)", ("focal_held", "others_held")),
+)
+
+
+def format_number(x: float) -> str:
+    """2–3 significant digits ("–" for NaN, whole numbers from 100 up)."""
+    if x is None or math.isnan(x):
+        return "–"
+    if x == 0 or abs(x) >= 100:
+        return f"{x:.0f}"
+    return f"{x:.3g}"
+
+
+def format_table(numbers: Mapping[str, Mapping[str, float]]) -> pd.DataFrame:
+    """Rows `TABLE_ROWS` × one column per group of `numbers` ({group: summarise(...)}), formatted cells."""
+    cells = {g: [" / ".join(format_number(m.get(k, math.nan)) for k in keys) for _, keys in TABLE_ROWS]
+             for g, m in numbers.items()}
+    return pd.DataFrame(cells, index=pd.Index([label for label, _ in TABLE_ROWS], name="measure"))
+
+
+def realism_table(groups: Mapping[str, Sequence[Scene]]) -> pd.DataFrame:
+    """The realism table of scene groups ({column name: scenes})."""
+    return format_table({g: measure(s) for g, s in groups.items()})
+
+
+def to_markdown(table: pd.DataFrame) -> str:
+    """A DataFrame of strings as a Markdown table (index as the first column)."""
+    head = [table.index.name or "", *map(str, table.columns)]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join([" --- "] * len(head)) + "|"]
+    lines += ["| " + " | ".join(str(c).replace("|", "\\|") for c in (i, *row)) + " |"
+              for i, row in zip(table.index, table.to_numpy())]
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------- figures
+# file stem -> (samples key, x label, integer bins)
+FIGURES: dict[str, tuple[str, str, bool]] = {
+    "hist_focal_mean_speed": ("focal_mean_speed", "focal mean speed (m/s)", False),
+    "hist_focal_jitter": ("focal_jitter", "focal jitter (m, per-axis RMS of raw − smoothed)", False),
+    "hist_others_jitter": ("others_jitter", "OTHERS jitter (m, per track)", False),
+    "hist_others_max_dist_av": ("others_max_dist_av", "OTHERS max distance to the AV per scene (m)", False),
+    "hist_fragment_length": ("fragment_length", "OTHERS fragment length (valid steps)", True),
+    "hist_focal_acceleration": ("focal_acc", "focal |acceleration|, median over steps (m/s²)", False),
+    "hist_focal_heading_change": ("focal_heading", "focal |heading change| over 5 s (deg)", False),
+}
+
+
+def _figure_values(samples: Mapping[str, np.ndarray], key: str) -> np.ndarray:
+    if not samples:
+        return np.zeros(0)
+    if key == "fragment_length":
+        steps = samples["others_valid_steps"]
+        return steps[steps < NUM_STEPS]
+    x = samples[key]
+    return x[np.isfinite(x)]
+
+
+def histogram_figure(values: Mapping[str, np.ndarray], xlabel: str, integer: bool = False):
+    """Overlaid density histograms (one step outline per group; the real data dashed black), common bins
+    over the pooled 0.5–99.5 % range (values outside are clipped into the end bins)."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(7, 4.2), layout="constrained")
+    ax = fig.add_subplot()
+    pooled = np.concatenate([v for v in values.values()]) if values else np.zeros(0)
+    if pooled.size == 0:
+        ax.text(0.5, 0.5, "no data", ha="center", va="center", transform=ax.transAxes)
+    else:
+        if integer:
+            bins = np.arange(0.5, NUM_STEPS + 0.5)
+            lo, hi = bins[0], bins[-1]
+        else:
+            lo, hi = np.percentile(pooled, [0.5, 99.5])
+            hi = hi if hi > lo else lo + 1.0
+            bins = np.linspace(lo, hi, int(np.clip(np.sqrt(pooled.size), 10, 40)) + 1)
+        for name, v in values.items():
+            if v.size == 0:
+                continue
+            real = name == REAL_LABEL
+            ax.hist(np.clip(v, lo, hi), bins=bins, density=True, histtype="step", linewidth=1.6,
+                    linestyle="--" if real else "-", color="black" if real else None, label=f"{name} (n={v.size})")
+        ax.legend(fontsize=8)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("density")
+    ax.grid(alpha=0.3)
+    return fig
+
+
+# --------------------------------------------------------------------------------------------- sources
+def default_against() -> Path:
+    """The real v1.1 sample CSVs: `../shared/data/argoverse/forecasting_sample/data` beside the repo root."""
+    return Path(__file__).resolve().parents[2].parent / "shared" / "data" / "argoverse" / "forecasting_sample" / "data"
+
+
+def _sorted_csvs(folder: Path) -> list[Path]:
+    files = list(folder.glob("*.csv"))
+    return sorted(files, key=lambda f: int(f.stem)) if all(f.stem.isdigit() for f in files) else sorted(files)
+
+
+def sequence_files(folder: Path, split: str = "all") -> list[Path]:
+    """The sequence CSVs of an Argoverse root (`<folder>/{train,val}/data`, train then val for "all") or of a
+    folder holding them directly (`split` then does not apply), in sorted file order."""
+    if split not in ("train", "val", "all"):
+        raise ValueError(f"split must be train, val or all, got {split!r}")
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise DataError(folder, "no such folder")
+    if any((folder / s / "data").is_dir() for s in ("train", "val")):
+        splits = ("train", "val") if split == "all" else (split,)
+        missing = [s for s in splits if not (folder / s / "data").is_dir()]
+        if split != "all" and missing:
+            raise DataError(folder / split / "data", "no such split folder")
+        files = [f for s in splits if s not in missing for f in _sorted_csvs(folder / s / "data")]
+    else:
+        files = _sorted_csvs(folder)
+    if not files:
+        raise DataError(folder, "no sequence CSVs (expected <folder>/*.csv or <folder>/{train,val}/data/*.csv)")
+    return files
+
+
+def resolve_source(source: str) -> Path:
+    """The folder of a SOURCE: "synthetic:<preset>[:<seed>]" (generated on first use) or a folder."""
+    if source.startswith("synthetic:"):
+        from fltp_flower.corpus import open_corpus
+
+        return open_corpus(source, progress=True).root
+    return Path(source).expanduser().resolve()
+
+
+def _peek_city(path: Path) -> str:
+    """CITY_NAME of the first data row ("?" when the file does not show one; it is read, and reported, later)."""
+    try:
+        with open(path, encoding="utf-8") as handle:
+            header = handle.readline().strip().split(",")
+            return handle.readline().strip().split(",")[header.index("CITY_NAME")]
+    except (OSError, UnicodeDecodeError, ValueError, IndexError):
+        return "?"
+
+
+def subsample_by_city(files: Sequence[Path], max_per_city: int) -> list[Path]:
+    """At most `max_per_city` files per city (city of the first data row), evenly spaced in the given order."""
+    by_city: dict[str, list[Path]] = {}
+    for f in files:
+        by_city.setdefault(_peek_city(f), []).append(f)
+    keep = set()
+    for group in by_city.values():
+        n, k = len(group), min(len(group), max(max_per_city, 0))
+        keep.update(group[i] for i in np.arange(k) * n // max(k, 1))
+    return [f for f in files if f in keep]
+
+
+def read_scenes(files: Iterable[Path]) -> tuple[list[Scene], list[tuple[str, str]]]:
+    """Scenes of the readable files (no maps) and (path, problem) of the others."""
+    from fltp_flower.data.argoverse_v1 import read_sequence_csv
+
+    scenes, bad = [], []
+    for f in files:
+        try:
+            scenes.append(read_sequence_csv(f))
+        except DataError as exc:
+            bad.append((str(f), exc.problem))
+    return scenes, bad
+
+
+def by_city(scenes: Iterable[Scene]) -> dict[str, list[Scene]]:
+    """Scenes grouped by city, cities in sorted order."""
+    groups: dict[str, list[Scene]] = {}
+    for s in scenes:
+        groups.setdefault(s.city, []).append(s)
+    return dict(sorted(groups.items()))
+
+
+# --------------------------------------------------------------------------------------------- command
+@dataclass
+class RealismReport:
+    """What `fltp data realism` computed: measures and samples per column, bad files per input."""
+
+    numbers: dict[str, dict[str, float]]
+    samples: dict[str, dict[str, np.ndarray]]
+    bad_files: dict[str, list[tuple[str, str]]]
+    inputs: dict[str, str]
+    seconds: float = 0.0
+    settings: dict[str, object] = field(default_factory=dict)
+
+    @property
+    def table(self) -> pd.DataFrame:
+        return format_table(self.numbers)
+
+    def markdown(self) -> str:
+        return to_markdown(self.table) + "\n\n" + LEGEND + "\n"
+
+    def to_json(self) -> str:
+        clean = {g: {k: (None if math.isnan(v) else v) for k, v in m.items()} for g, m in self.numbers.items()}
+        return json.dumps({"inputs": self.inputs, "settings": self.settings, "columns": list(self.numbers),
+                           "measures": clean, "bad_files": {k: [{"path": p, "problem": why} for p, why in v]
+                                                            for k, v in self.bad_files.items()},
+                           "smoothing": {"filter": "scipy.signal.savgol_filter", "window_steps": SG_WINDOW,
+                                         "polyorder": SG_ORDER, "min_run_steps": SG_WINDOW},
+                           "seconds": round(self.seconds, 2)}, indent=1) + "\n"
+
+    def write(self, out: Path) -> list[Path]:
+        """realism.md, realism.json and the histogram PNGs in `out`, each written atomically."""
+        from fltp_flower.data.files import atomic_path, atomic_write_text
+
+        out = Path(out)
+        written = [out / "realism.md", out / "realism.json"]
+        atomic_write_text(written[0], self.markdown())
+        atomic_write_text(written[1], self.to_json())
+        for stem, (key, label, integer) in FIGURES.items():
+            fig = histogram_figure({g: _figure_values(s, key) for g, s in self.samples.items()}, label, integer)
+            path = out / f"{stem}.png"
+            with atomic_path(path, suffix=".png") as tmp:
+                fig.savefig(tmp, format="png", dpi=110)
+            written.append(path)
+        return written
+
+
+def realism_report(source: str, against: str | Path | None = None, split: str = "all", max_scenes: int = 600,
+                   log: TextIO | None = None, resolve: Callable[[str], Path] = resolve_source) -> RealismReport:
+    """Measures of SOURCE (one column per city) and of `against` (one column, `REAL_LABEL`; None: skipped).
+
+    Bad files are skipped and listed on `log` (count and names; default: stderr at call time)."""
+    log = log or sys.stderr
+    start = time.perf_counter()
+    inputs: dict[str, tuple[str, Path]] = {"source": (source, resolve(source))}
+    if against is not None:
+        inputs["against"] = (str(against), Path(against).expanduser().resolve())
+    numbers: dict[str, dict[str, float]] = {}
+    samples: dict[str, dict[str, np.ndarray]] = {}
+    bad_files: dict[str, list[tuple[str, str]]] = {}
+    for role, (name, folder) in inputs.items():
+        files = subsample_by_city(sequence_files(folder, split), max_scenes)
+        scenes, bad = read_scenes(files)
+        bad_files[role] = bad
+        if bad:
+            print(f"{name}: skipped {len(bad)} bad file(s) of {len(files)}:", file=log)
+            for path, why in bad:
+                print(f"  {path}: {why}", file=log)
+        if not scenes:
+            raise DataError(folder, f"no readable sequence CSV ({len(bad)} bad file(s))")
+        groups = by_city(scenes) if role == "source" else {REAL_LABEL: scenes}
+        for column, group in groups.items():
+            label = column if column not in numbers else f"{column} ({role})"
+            samples[label] = collect(group)
+            numbers[label] = summarise(samples[label])
+    return RealismReport(numbers, samples, bad_files, {k: str(v[1]) for k, v in inputs.items()},
+                         time.perf_counter() - start, {"split": split, "max_scenes_per_city": max_scenes})

@@ -1,0 +1,174 @@
+"""Conflict zones of a road network: where two lanes' swept areas meet, and who gives way there.
+
+A conflict is a pair of lanes (i, j) whose centerlines come closer than `CONFLICT_DISTANCE` somewhere
+(crossing, merging or diverging inside a junction), that are not one after the other on a route and not
+side-by-side neighbours. Each conflict is stored twice (i, j) and (j, i) as a directed row with the arc-length
+interval [enter, leave] of the zone on lane i. Priority (who yields): a lane entered from a stop sign or a
+give-way line yields to every other; a left turn yields to straight and right movements; equal ranks are
+first come, first served (by time to arrival, ties by vehicle slot).
+
+Crosswalks are zones too: for each crosswalk, the lanes that cross it and the interval on each.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from fltp_flower.data.synthetic.network import TURN_LEFT, RoadNetwork
+
+CONFLICT_DISTANCE = 2.6  # m between centerlines: two 1.9 m wide vehicles plus a margin
+CROSSWALK_HALF_WIDTH = 2.0  # m either side of a crosswalk's line that a vehicle must keep clear
+RANK_YIELD, RANK_LEFT, RANK_MAJOR = 0, 1, 2
+
+
+@dataclass(frozen=True)
+class ConflictTable:
+    """R directed conflict rows and per-lane row lists; X crosswalk rows.
+
+    Attributes:
+        lane / other: (R,) int64 lane rows i and j; enter / leave: (R,) float64 zone interval on lane i (m);
+            other_enter / other_leave: (R,) the zone interval on lane j.
+        yields: (R,) bool, lane i gives way to lane j; first_come: (R,) bool, equal ranks.
+        rows_of_lane: (L, C) int64 conflict rows of each lane (-1 padded).
+        walk_lane / walk_crossing / walk_enter / walk_leave: (X,) lane row, crosswalk index, interval on the
+            lane covered by that crosswalk; walk_rows_of_lane: (L, D) int64 (-1 padded).
+    """
+
+    lane: np.ndarray
+    other: np.ndarray
+    enter: np.ndarray
+    leave: np.ndarray
+    other_enter: np.ndarray
+    other_leave: np.ndarray
+    yields: np.ndarray
+    first_come: np.ndarray
+    rows_of_lane: np.ndarray
+    walk_lane: np.ndarray
+    walk_crossing: np.ndarray
+    walk_enter: np.ndarray
+    walk_leave: np.ndarray
+    walk_rows_of_lane: np.ndarray
+
+
+def lane_rank(net: RoadNetwork) -> np.ndarray:
+    """(L,) int rank: stop/give-way entries lowest, left turns next, the rest highest."""
+    rank = np.full(net.num_lanes, RANK_MAJOR, np.int64)
+    rank[net.lanes.turn_direction == TURN_LEFT] = RANK_LEFT
+    rank[net.stop_controlled | net.yield_controlled] = RANK_YIELD
+    return rank
+
+
+def _related(net: RoadNetwork) -> set[tuple[int, int]]:
+    """Lane pairs that never conflict: one after the other (up to two steps) or side-by-side neighbours."""
+    succ = [[int(s) for s in row if s >= 0] for row in net.successor_rows]
+    pairs: set[tuple[int, int]] = set()
+    for a in range(net.num_lanes):
+        for b in succ[a]:
+            pairs.add((a, b))
+            for c in succ[b]:
+                pairs.add((a, c))
+        for n in (int(net.left_row[a]), int(net.right_row[a])):
+            if n >= 0:
+                pairs.add((a, n))
+    return pairs | {(b, a) for a, b in pairs}
+
+
+def _intervals(points: np.ndarray, spacing: np.ndarray, a: int, b: int, dist: float) -> tuple[float, float]:
+    """Arc-length interval on lane a where its centerline is within `dist` of lane b's centerline."""
+    d = np.linalg.norm(points[a][:, None, :] - points[b][None, :, :], axis=2).min(axis=1)
+    close = np.flatnonzero(d < dist)
+    return float(close.min() - 1) * spacing[a], float(close.max() + 1) * spacing[a]
+
+
+_TABLES: dict[int, tuple[RoadNetwork, ConflictTable]] = {}
+
+
+def conflicts_of(net: RoadNetwork) -> ConflictTable:
+    """The conflict table of `net`, built once per network object (the cities' networks are cached)."""
+    hit = _TABLES.get(id(net))
+    if hit is None or hit[0] is not net:
+        hit = _TABLES[id(net)] = (net, build_conflicts(net))
+    return hit[1]
+
+
+def build_conflicts(net: RoadNetwork) -> ConflictTable:
+    points, spacing, n_l = net.points, net.spacing, net.num_lanes
+    flat = points.reshape(-1, 2)
+    owner = np.repeat(np.arange(n_l), points.shape[1])
+    near = cKDTree(flat).query_pairs(CONFLICT_DISTANCE, output_type="ndarray")
+    lane_pairs = np.unique(np.sort(np.stack([owner[near[:, 0]], owner[near[:, 1]]], axis=1), axis=1), axis=0)
+    lane_pairs = lane_pairs[lane_pairs[:, 0] != lane_pairs[:, 1]]
+    related = _related(net)
+    rank = lane_rank(net)
+    rows: list[tuple[int, int, float, float, float, float, bool, bool]] = []
+    for a, b in lane_pairs:
+        a, b = int(a), int(b)
+        if (a, b) in related:
+            continue
+        ea, la = _intervals(points, spacing, a, b, CONFLICT_DISTANCE)
+        eb, lb = _intervals(points, spacing, b, a, CONFLICT_DISTANCE)
+        equal = rank[a] == rank[b]
+        rows.append((a, b, ea, la, eb, lb, bool(rank[a] < rank[b]), bool(equal)))
+        rows.append((b, a, eb, lb, ea, la, bool(rank[b] < rank[a]), bool(equal)))
+    arr = np.array([r[:6] for r in rows], dtype=np.float64).reshape(-1, 6)
+    lane = arr[:, 0].astype(np.int64)
+    table_rows = _rows_of(lane, n_l)
+    w_lane, w_cross, w_enter, w_leave = _crosswalk_rows(net)
+    return ConflictTable(
+        lane=lane,
+        other=arr[:, 1].astype(np.int64),
+        enter=np.maximum(arr[:, 2], 0.0),
+        leave=arr[:, 3],
+        other_enter=np.maximum(arr[:, 4], 0.0),
+        other_leave=arr[:, 5],
+        yields=np.array([r[6] for r in rows], dtype=bool),
+        first_come=np.array([r[7] for r in rows], dtype=bool),
+        rows_of_lane=table_rows,
+        walk_lane=w_lane,
+        walk_crossing=w_cross,
+        walk_enter=w_enter,
+        walk_leave=w_leave,
+        walk_rows_of_lane=_rows_of(w_lane, n_l),
+    )
+
+
+def _rows_of(lane: np.ndarray, n_l: int) -> np.ndarray:
+    """(L, C) rows grouped by lane, -1 padded (C >= 1)."""
+    counts = np.bincount(lane, minlength=n_l) if lane.size else np.zeros(n_l, np.int64)
+    out = np.full((n_l, max(1, int(counts.max(initial=0)))), -1, np.int64)
+    order = np.argsort(lane, kind="stable")
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    for l in np.flatnonzero(counts):
+        out[l, : counts[l]] = order[starts[l] : starts[l] + counts[l]]
+    return out
+
+
+def _crosswalk_rows(net: RoadNetwork) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Lanes crossing each crosswalk and the interval on the lane within CROSSWALK_HALF_WIDTH of its line."""
+    lanes, crossings, enters, leaves = [], [], [], []
+    for x, (p, q) in enumerate(net.crosswalks):
+        d = q - p
+        length = float(np.linalg.norm(d))
+        if length < 1e-6:
+            continue
+        u = d / length
+        normal = np.array([-u[1], u[0]])
+        rel = net.points - p  # (L, P, 2)
+        along = rel @ u
+        across = rel @ normal
+        inside = (np.abs(across) < CROSSWALK_HALF_WIDTH) & (along > -0.5) & (along < length + 0.5)
+        for lane in np.flatnonzero(inside.any(axis=1)):
+            idx = np.flatnonzero(inside[lane])
+            lanes.append(int(lane))
+            crossings.append(x)
+            enters.append(max(0.0, float(idx.min() - 1) * net.spacing[lane]))
+            leaves.append(float(idx.max() + 1) * net.spacing[lane])
+    return (
+        np.array(lanes, np.int64),
+        np.array(crossings, np.int64),
+        np.array(enters, np.float64),
+        np.array(leaves, np.float64),
+    )

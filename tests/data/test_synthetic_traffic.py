@@ -1,0 +1,205 @@
+"""City version 2 traffic: no two bodies ever overlap, conflict zones are exclusive, parked cars and
+pull-outs exist, lane changes are smooth. Checked with code independent of the simulation's own test."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fltp_flower.data.synthetic import CITIES, CITY_STYLES, city_network, generate_scenes
+from fltp_flower.data.synthetic import traffic as T
+from fltp_flower.data.synthetic.conflicts import conflicts_of
+from fltp_flower.data.synthetic.windows import SWITCH_STRIDE
+
+PED_UID = 10**9  # pedestrians' uids start here (traffic.simulate)
+
+
+def _inside(points: np.ndarray, centre: np.ndarray, heading: float, half: tuple[float, float]) -> np.ndarray:
+    """(M,) points (M, 2) strictly inside the box."""
+    c, s = np.cos(heading), np.sin(heading)
+    d = points - centre
+    along, across = d @ np.array([c, s]), d @ np.array([-s, c])
+    return (np.abs(along) < half[0] - 1e-6) & (np.abs(across) < half[1] - 1e-6)
+
+
+def _box_points(centre: np.ndarray, heading: float) -> np.ndarray:
+    """A 13 x 7 grid over a vehicle box, corners included (an independent overlap test by sampling)."""
+    a, b = np.meshgrid(np.linspace(-0.5, 0.5, 13) * T.VEHICLE_LENGTH, np.linspace(-0.5, 0.5, 7) * T.VEHICLE_WIDTH)
+    c, s = np.cos(heading), np.sin(heading)
+    local = np.stack([a.ravel(), b.ravel()], 1)
+    return centre + local @ np.array([[c, s], [-s, c]])
+
+
+def _sampled_overlaps(xy: np.ndarray, heading: np.ndarray) -> int:
+    """Vehicle pairs (centres (N, 2)) where a sample point of one box lies inside the other."""
+    half = (T.VEHICLE_LENGTH / 2, T.VEHICLE_WIDTH / 2)
+    d = np.linalg.norm(xy[:, None] - xy[None], axis=2)
+    count = 0
+    for i, j in zip(*np.nonzero(np.triu(d < 5.0, 1))):
+        if _inside(_box_points(xy[i], heading[i]), xy[j], heading[j], half).any() or _inside(
+            _box_points(xy[j], heading[j]), xy[i], heading[i], half
+        ).any():
+            count += 1
+    return count
+
+
+@pytest.fixture(scope="module", params=CITIES)
+def run(request):
+    city = request.param
+    net, style = city_network(city), CITY_STYLES[city]
+    rng = np.random.default_rng(3)
+    cfg = T.SimConfig(warmup_s=5.0, record_s=25.0, max_vehicles=600, density=20.0, inflow=0.2, parked_share=0.5)
+    traffic = T._Traffic(net, style, cfg, rng)
+    peds = T.Pedestrians(net, style.pedestrians_per_sidewalk, rng, first_uid=PED_UID)
+    steps = []
+    for _ in range(250):
+        traffic.step(peds)
+        live = np.flatnonzero(traffic.active)
+        steps.append(
+            dict(
+                xy=traffic.positions()[live], heading=traffic.heading[live], lane=traffic.lane[live],
+                s=traffic.s[live], parked=traffic.parked[live], uid=traffic.uid[live], ped=peds.positions(),
+                shift=traffic._shift()[live],
+            )
+        )
+    return city, net, traffic, steps
+
+
+def test_no_two_vehicles_ever_overlap(run):
+    _, _, traffic, steps = run
+    overlaps = sum(_sampled_overlaps(st["xy"], st["heading"]) for st in steps[::2])
+    assert overlaps == 0
+    moving = np.mean([(~st["parked"]).sum() for st in steps])
+    assert moving > 100  # a real city's worth of traffic was checked
+    # the guarantee (putting bodies back) is a rare last resort, not the traffic model
+    assert traffic.holds < 0.01 * moving * len(steps)
+
+
+def test_no_vehicle_runs_over_a_pedestrian(run):
+    _, _, _, steps = run
+    for st in steps[::2]:
+        if st["ped"].shape[0] == 0:
+            continue
+        d = np.linalg.norm(st["ped"][:, None] - st["xy"][None], axis=2)
+        for p, v in zip(*np.nonzero(d < 3.0)):
+            box = _inside(st["ped"][p : p + 1], st["xy"][v], st["heading"][v], (T.VEHICLE_LENGTH / 2, T.VEHICLE_WIDTH / 2))
+            assert not box.any()
+
+
+def test_conflict_zones_are_held_by_one_side_at_a_time(run):
+    """Two vehicles are never both inside the two zones of a conflict (crossing, merging or diverging)."""
+    _, net, _, steps = run
+    table = conflicts_of(net)
+    assert table.lane.shape[0] > 0
+    both = 0
+    for st in steps:
+        moving = ~st["parked"]
+        lane, s = st["lane"][moving], st["s"][moving]
+        for r in range(0, table.lane.shape[0], 2):  # rows come in (i, j), (j, i) pairs
+            a = (lane == table.lane[r]) & (s > table.enter[r]) & (s < table.leave[r])
+            b = (lane == table.other[r]) & (s > table.other_enter[r]) & (s < table.other_leave[r])
+            both += bool(a.any() and b.any())
+    assert both == 0
+
+
+def test_parked_cars_stand_at_the_kerb_and_some_pull_out(run):
+    _, net, traffic, steps = run
+    parked_share = np.mean([st["parked"].mean() for st in steps])
+    assert 0.2 < parked_share < 0.8
+    first, last = steps[0], steps[-1]
+    was_parked = set(first["uid"][first["parked"]].tolist())
+    now_moving = set(last["uid"][~last["parked"]].tolist())
+    if net.kerb_slots.shape[0] > 300:
+        assert was_parked & now_moving  # pull-outs happened
+    # a parked car stands still
+    still = {u: xy for u, xy in zip(first["uid"][first["parked"]], first["xy"][first["parked"]])}
+    for u, xy, p in zip(last["uid"], last["xy"], last["parked"]):
+        if p and u in still:
+            assert np.linalg.norm(xy - still[u]) < 1e-9
+
+
+def test_lane_changes_move_sideways_smoothly(run):
+    """The lateral offset of every moving vehicle changes by at most a few cm per step (no jumps, no kinks)."""
+    _, _, _, steps = run
+    jumps = []
+    for a, b in zip(steps[:-1], steps[1:]):
+        same, ia, ib = np.intersect1d(a["uid"], b["uid"], return_indices=True)
+        keep = ~a["parked"][ia] & ~b["parked"][ib] & (a["lane"][ia] == b["lane"][ib])
+        jumps.append(np.abs(b["shift"][ib] - a["shift"][ia])[keep])
+    jumps = np.concatenate(jumps)
+    assert jumps.max() < 0.35  # 3.5 m in >= 3 s with a cosine profile: <= 0.19 m per step, plus corner cuts
+    assert (jumps > 0.01).mean() > 0.001  # lane changes happen
+
+
+@pytest.mark.parametrize("city", CITIES)
+def test_generated_scenes_hold_no_overlapping_vehicles(city):
+    """A few hundred scenes' ground truth: vehicle centres are never closer than a box width (1.9 m), a
+    pedestrian never closer to a vehicle centre than half its width plus its radius."""
+    scenes = generate_scenes(city, 150, seed=5, noise=False)
+    assert len(scenes) == 150
+    for scene in scenes:
+        uids = np.array([int(t.rsplit("-", 1)[1]) for t in scene.track_ids]) % SWITCH_STRIDE
+        vehicle = uids < PED_UID
+        for step in range(scene.positions.shape[1]):
+            ok = scene.valid[:, step]
+            xy, veh = scene.positions[ok, step], vehicle[ok]
+            d = np.linalg.norm(xy[:, None] - xy[None], axis=2)
+            np.fill_diagonal(d, np.inf)
+            vv = d[np.ix_(veh, veh)]
+            assert vv.min(initial=np.inf) >= T.VEHICLE_WIDTH - 1e-6, (scene.seq_id, step)
+            pv = d[np.ix_(~veh, veh)]
+            assert pv.min(initial=np.inf) >= T.VEHICLE_WIDTH / 2 + T.PEDESTRIAN_RADIUS - 1e-6, (scene.seq_id, step)
+
+
+@pytest.mark.parametrize("city", CITIES)
+def test_priority_rules_of_the_conflict_table(city):
+    """Give-way entries yield to every lane they conflict with; a left turn yields to straight and right
+    movements it crosses; equal ranks are first come, first served; rows come in mirrored pairs."""
+    net = city_network(city)
+    t = conflicts_of(net)
+    turn = net.lanes.turn_direction
+    low = net.stop_controlled | net.yield_controlled
+    i, j = t.lane, t.other
+    assert np.array_equal(i[0::2], j[1::2]) and np.array_equal(j[0::2], i[1::2])
+    assert not (t.yields & t.first_come).any()
+    # a give-way lane against a lane with priority always yields; the lane with priority never does
+    major = ~low[j] & (turn[j] != 1)
+    assert t.yields[low[i] & major].all()
+    assert not t.yields[~low[i] & low[j]].any()
+    left_vs_major = (turn[i] == 1) & ~low[i] & (turn[j] != 1) & ~low[j]
+    assert left_vs_major.any() and t.yields[left_vs_major].all()
+    assert t.first_come[(low[i] == low[j]) & ((turn[i] == 1) == (turn[j] == 1))].all()
+    # crossing conflicts exist inside junctions: most junction connectors have some
+    junction = net.lanes.is_intersection
+    with_rows = np.zeros(net.num_lanes, bool)
+    with_rows[i] = True
+    assert with_rows[junction].mean() > 0.5
+
+
+@pytest.mark.parametrize("city", CITIES)
+def test_vehicles_that_give_way_enter_only_into_a_gap(city):
+    """Gap acceptance: when a vehicle that must give way (left turn, stop or give-way line) enters a conflict
+    zone, the nearest vehicle with priority arrives there no sooner than 2 s later (drivers accept 3-6 s;
+    a waited-out deadlock may shorten it) in at least 95 % of the entries, and there are such entries."""
+    net, style = city_network(city), CITY_STYLES[city]
+    rng = np.random.default_rng(11)
+    cfg = T.SimConfig(warmup_s=5.0, record_s=30.0, max_vehicles=600, density=20.0, inflow=0.25)
+    traffic = T._Traffic(net, style, cfg, rng)
+    peds = T.Pedestrians(net, style.pedestrians_per_sidewalk, rng, first_uid=PED_UID)
+    table = conflicts_of(net)
+    rows = np.flatnonzero(table.yields)
+    line = table.enter[rows] - T.HALF - T.ZONE_MARGIN
+    entered, short = 0, 0
+    for _ in range(300):
+        lane0, s0, active0 = traffic.lane.copy(), traffic.s.copy(), traffic.active.copy()
+        traffic.step(peds)
+        keys, speeds, _, lanes = traffic._entries()
+        _, tta = traffic._zone_state(keys, speeds, lanes, table.other[rows], table.other_enter[rows], table.other_leave[rows])
+        same = active0 & traffic.active & (lane0 == traffic.lane)
+        for k, r in enumerate(rows):
+            on = same & (traffic.lane == table.lane[r]) & (s0 < line[k]) & (traffic.s >= line[k])
+            n = int(on.sum())
+            entered += n
+            short += n * bool(tta[k] < 2.0)
+    assert entered >= 10
+    assert short <= 0.05 * entered
