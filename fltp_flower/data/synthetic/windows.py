@@ -76,6 +76,7 @@ NOISE_LOG_SPREAD = 0.6
 NOISE_NEAR, NOISE_PER_M, NOISE_MAX_FACTOR = 0.45, 1.0 / 40.0, 2.0  # factor 0.45 + d / 40 m, at most 2
 NOISE_PER_MPS, NOISE_MAX_SPEED = 0.025, 15.0  # factor 1 + 0.025 per m/s of mean speed (up to 15 m/s)
 NOISE_FAST_RHO, NOISE_SLOW_RHO, NOISE_SLOW_SHARE = 0.2, 0.9, 0.2  # AR(1) mix; SLOW_SHARE of the variance
+NOISE_ALONG, NOISE_ACROSS = 1.3, 0.5  # along / across the motion: per-axis RMS kept (sqrt((1.3^2 + 0.5^2) / 2) = 0.98)
 AV_NOISE_PER_MPS = 0.0015  # m per m/s: the AV's localisation noise (fast AR(1) only; none standing still)
 TIME_JITTER = 0.0037  # s, median per-scene std of a timestamp's offset from the grid (real: Δt std ~5 ms)
 TIME_JITTER_SPREAD = 0.4  # lognormal spread of that std over scenes
@@ -485,6 +486,12 @@ class SceneCutter:
         slow_share[0] = 0.0
         fast, slow = _ar1(eps[0], NOISE_FAST_RHO), _ar1(eps[1], NOISE_SLOW_RHO)
         mix = np.sqrt(1 - slow_share)[:, None, None] * fast + np.sqrt(slow_share)[:, None, None] * slow
+        # a tracker's box centre wanders more along the object than across it: mix holds (along, across)
+        motion = np.gradient(positions, axis=1)
+        norm = np.sqrt((motion**2).sum(-1, keepdims=True))
+        along = np.where(norm > 1e-3, motion / np.maximum(norm, 1e-9), np.array([1.0, 0.0]))
+        across = np.stack([-along[..., 1], along[..., 0]], axis=-1)
+        mix = NOISE_ALONG * mix[..., :1] * along + NOISE_ACROSS * mix[..., 1:] * across
         out = positions + mix * sigma[:, None, None]
         source = np.maximum.accumulate(np.where(held, 0, np.arange(T)[None]), axis=1)  # the last detection
         return np.take_along_axis(out, source[..., None], axis=1)
