@@ -14,7 +14,7 @@ from fltp_flower.data.argoverse_v1 import read_sequence_csv, write_sequence_csv
 from fltp_flower.data.scene import NUM_STEPS, Scene
 from fltp_flower.data.synthetic import CITY_STYLES, city_network, generate_scenes
 from fltp_flower.data.synthetic.generate import city_vector_map
-from fltp_flower.data.synthetic.overlap import overlapping_pairs
+from fltp_flower.data.synthetic.bodies import overlapping_pairs
 from fltp_flower.data.synthetic.traffic import DT, SimConfig, SimRecord, simulate
 from fltp_flower.data.synthetic.windows import (
     EPOCH,
@@ -54,7 +54,7 @@ def pairs_of(positions, heading, is_vehicle, valid=None, margin=0.0) -> list[lis
     return overlapping_pairs(positions, heading, np.asarray(is_vehicle, bool), valid, margin).tolist()
 
 
-# ------------------------------------------------------------------------------ overlap.py by hand
+# ------------------------------------------------------------------------------ bodies.py by hand
 def test_head_on_boxes_touching_overlap_and_apart_do_not():
     assert pairs_of([[0, 0], [4.5, 0]], [0, np.pi], [True, True]) == [[0, 0, 1]]  # bumpers touch
     assert pairs_of([[0, 0], [4.6, 0]], [0, np.pi], [True, True]) == []  # 0.1 m apart

@@ -76,14 +76,38 @@ def test_no_two_vehicles_ever_overlap(run):
 
 
 def test_no_vehicle_runs_over_a_pedestrian(run):
+    """No pedestrian disc (r 0.3 m) touches a vehicle box: its centre is never within 0.3 m of the box."""
     _, _, _, steps = run
+    grown = (T.VEHICLE_LENGTH / 2 + T.PEDESTRIAN_RADIUS, T.VEHICLE_WIDTH / 2 + T.PEDESTRIAN_RADIUS)
+    close = 0
     for st in steps[::2]:
         if st["ped"].shape[0] == 0:
             continue
         d = np.linalg.norm(st["ped"][:, None] - st["xy"][None], axis=2)
-        for p, v in zip(*np.nonzero(d < 3.0)):
-            box = _inside(st["ped"][p : p + 1], st["xy"][v], st["heading"][v], (T.VEHICLE_LENGTH / 2, T.VEHICLE_WIDTH / 2))
-            assert not box.any()
+        for p, v in zip(*np.nonzero(d < 3.5)):
+            close += 1
+            c, s = np.cos(st["heading"][v]), np.sin(st["heading"][v])
+            rel = st["ped"][p] - st["xy"][v]
+            local = np.abs(np.array([rel @ np.array([c, s]), rel @ np.array([-s, c])]))
+            outside = np.maximum(local - np.array([T.VEHICLE_LENGTH / 2, T.VEHICLE_WIDTH / 2]), 0.0)
+            assert (local >= np.array(grown)).any() or np.linalg.norm(outside) >= T.PEDESTRIAN_RADIUS - 1e-6
+
+
+def test_vehicles_move_continuously_and_enter_along_their_lane(run):
+    """Between two steps no vehicle jumps (its uid keeps one body; a freed slot is not refilled at once), and a
+    vehicle's heading is its direction of motion or, standing or just entered, its lane's direction."""
+    _, net, _, steps = run
+    for a, b in zip(steps[:-1], steps[1:]):
+        same, ia, ib = np.intersect1d(a["uid"], b["uid"], return_indices=True)
+        step = np.linalg.norm(b["xy"][ib] - a["xy"][ia], axis=1)
+        assert step.max(initial=0.0) < 2.6  # 20 m/s at most, plus a lateral shift
+        new = ~np.isin(b["uid"], a["uid"]) & ~b["parked"]
+        for k in np.flatnonzero(new):
+            lane, s = int(b["lane"][k]), float(b["s"][k])
+            seg = min(int(s / net.spacing[lane]), net.points.shape[1] - 2)
+            tangent = net.points[lane, seg + 1] - net.points[lane, seg]
+            diff = np.angle(np.exp(1j * (b["heading"][k] - np.arctan2(tangent[1], tangent[0]))))
+            assert abs(diff) < 0.35, (int(b["uid"][k]), float(diff))
 
 
 def test_conflict_zones_are_held_by_one_side_at_a_time(run):

@@ -1,66 +1,147 @@
-"""Bodies of road users and when two of them overlap: vehicles are oriented boxes, pedestrians discs."""
+"""Bodies of road users and when two of them overlap: vehicles are oriented boxes, pedestrians discs.
+
+`overlapping_pairs` finds candidate pairs with a cheap prefilter (centre distance below the largest possible
+contact distance, the box diagonal, by a sort-and-sweep over all steps at once) and then tests only those:
+the separating axis theorem for two boxes (the four edge normals), the closest point of the box for a box and
+a disc, the centre distance for two discs. Touching bodies count as overlapping. The simulation checks every
+step with `overlapping` (pedestrians may walk past each other), the scene cutter every scene's ground truth.
+"""
 
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 VEHICLE_LENGTH = 4.5  # m; bumper-to-bumper gap = centre distance - this
 VEHICLE_WIDTH = 1.9  # m
 PEDESTRIAN_RADIUS = 0.3  # m
-_REACH = float(np.hypot(VEHICLE_LENGTH, VEHICLE_WIDTH))  # centres further apart never overlap
+
+_EPS = 1e-9  # m, slack so that exactly touching bodies count as overlapping despite rounding
 
 
-def _box_axes(heading: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Unit forward and left vectors (P, 2) of boxes with `heading` (P,)."""
+def _close_pairs(xy: np.ndarray, steps: np.ndarray, reach: float) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs (a, b), a != b, of points xy (P, 2) at the same step less than `reach` apart.
+
+    Sort-and-sweep in bands: points sorted by (step, y band of width `reach`, x); each is paired with the
+    following points of its band whose x is within `reach`, and with the points of the next band (same
+    step) within `reach` in x; then pairs at different steps or further apart than `reach` are dropped."""
+    x = xy[:, 0] - xy[:, 0].min()
+    band = np.floor((xy[:, 1] - xy[:, 1].min()) / reach).astype(np.int64)
+    span = float(x.max()) + 2.0 * reach + 1.0  # bands are this far apart along the sweep axis
+    key = (steps.astype(np.int64) * (int(band.max()) + 2) + band) * span + x
+    order = np.argsort(key, kind="stable")
+    key = key[order]
+    index = np.arange(key.shape[0])
+    same_end = np.searchsorted(key, key + reach, side="right")
+    next_lo = np.searchsorted(key, key + span - reach, side="left")
+    next_hi = np.searchsorted(key, key + span + reach, side="right")
+    first = np.concatenate([index + 1, next_lo])
+    count = np.concatenate([same_end - index - 1, next_hi - next_lo])
+    total = int(count.sum())
+    if total == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    a = np.repeat(np.concatenate([index, index]), count)
+    b = np.repeat(first, count) + (np.arange(total) - np.repeat(np.cumsum(count) - count, count))
+    a, b = order[a], order[b]
+    d = xy[b] - xy[a]
+    keep = ((d**2).sum(1) < reach**2) & (steps[a] == steps[b])
+    return a[keep], b[keep]
+
+
+def _axes(heading: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unit vectors along a box's length (u) and width (v), each (..., 2)."""
     c, s = np.cos(heading), np.sin(heading)
-    return np.stack([c, s], axis=1), np.stack([-s, c], axis=1)
+    return np.stack([c, s], -1), np.stack([-s, c], -1)
 
 
-def boxes_overlap(xy_a: np.ndarray, h_a: np.ndarray, xy_b: np.ndarray, h_b: np.ndarray,
-                  margin: float = 0.0) -> np.ndarray:
-    """(P,) bool: do vehicle boxes a and b (centres (P, 2), headings (P,)) overlap (separating axis test).
-
-    `margin` grows every box by that much on each side; touching boxes do not overlap."""
-    half = np.array([VEHICLE_LENGTH / 2 + margin, VEHICLE_WIDTH / 2 + margin])
-    fa, la = _box_axes(h_a)
-    fb, lb = _box_axes(h_b)
-    d = xy_b - xy_a
-    separated = np.zeros(xy_a.shape[0], bool)
-    for axis in (fa, la, fb, lb):
-        ra = half[0] * np.abs((fa * axis).sum(1)) + half[1] * np.abs((la * axis).sum(1))
-        rb = half[0] * np.abs((fb * axis).sum(1)) + half[1] * np.abs((lb * axis).sum(1))
-        separated |= np.abs((d * axis).sum(1)) >= ra + rb
-    return ~separated
+def _boxes_overlap(d: np.ndarray, h1: np.ndarray, h2: np.ndarray, half_l: float, half_w: float) -> np.ndarray:
+    """(M,) bool: do two equal boxes (half extents half_l x half_w) with centre offset d (M, 2) overlap?"""
+    u1, v1 = _axes(h1)
+    u2, v2 = _axes(h2)
+    hit = np.ones(d.shape[0], bool)
+    for axis in (u1, v1, u2, v2):
+        r1 = half_l * np.abs((u1 * axis).sum(1)) + half_w * np.abs((v1 * axis).sum(1))
+        r2 = half_l * np.abs((u2 * axis).sum(1)) + half_w * np.abs((v2 * axis).sum(1))
+        hit &= np.abs((d * axis).sum(1)) <= r1 + r2 + _EPS
+    return hit
 
 
-def disc_box_overlap(xy_disc: np.ndarray, xy_box: np.ndarray, h_box: np.ndarray, margin: float = 0.0) -> np.ndarray:
-    """(P,) bool: does a pedestrian disc overlap a vehicle box."""
-    f, left = _box_axes(h_box)
-    d = xy_disc - xy_box
-    local = np.stack([(d * f).sum(1), (d * left).sum(1)], axis=1)
-    half = np.array([VEHICLE_LENGTH / 2 + margin, VEHICLE_WIDTH / 2 + margin])
-    outside = np.maximum(np.abs(local) - half, 0.0)
-    return np.linalg.norm(outside, axis=1) < PEDESTRIAN_RADIUS + margin
+def _box_disc_overlap(
+    d: np.ndarray, heading: np.ndarray, half_l: float, half_w: float, radius: float
+) -> np.ndarray:
+    """(M,) bool: does a disc of `radius` at offset d (M, 2) from a box's centre touch the box?"""
+    u, v = _axes(heading)
+    along, across = (d * u).sum(1), (d * v).sum(1)
+    out_l = np.maximum(np.abs(along) - half_l, 0.0)
+    out_w = np.maximum(np.abs(across) - half_w, 0.0)
+    return out_l**2 + out_w**2 <= (radius + _EPS) ** 2
 
 
-def overlapping(xy: np.ndarray, heading: np.ndarray, is_vehicle: np.ndarray, margin: float = 0.0) -> np.ndarray:
-    """(P, 2) index pairs i < j of bodies (centres (N, 2), headings (N,), is_vehicle (N,)) that overlap:
-    vehicle-vehicle and vehicle-pedestrian (pedestrians walk past each other)."""
-    if xy.shape[0] < 2:
-        return np.zeros((0, 2), np.int64)
-    pairs = cKDTree(xy).query_pairs(_REACH + 2 * margin, output_type="ndarray")
-    if pairs.shape[0] == 0:
-        return np.zeros((0, 2), np.int64)
-    i, j = pairs[:, 0], pairs[:, 1]
-    vi, vj = is_vehicle[i], is_vehicle[j]
-    hit = np.zeros(pairs.shape[0], bool)
-    both = vi & vj
+def overlapping_pairs(
+    positions: np.ndarray,
+    heading: np.ndarray,
+    is_vehicle: np.ndarray,
+    valid: np.ndarray,
+    margin: float = 0.0,
+) -> np.ndarray:
+    """Pairs of bodies that overlap at the same step.
+
+    Args:
+        positions: (T, N, 2) centre xy (m).
+        heading: (T, N) heading (rad) of each vehicle's length axis (ignored for pedestrians).
+        is_vehicle: (N,) bool, True for a VEHICLE_LENGTH x VEHICLE_WIDTH box, False for a pedestrian disc
+            of radius PEDESTRIAN_RADIUS.
+        valid: (T, N) bool, where a body is present.
+        margin: every body is grown by margin / 2 (boxes' half extents, discs' radius), so pairs closer
+            than about `margin` count too.
+
+    Returns:
+        (P, 3) int64 rows [step, i, j] with i < j, sorted; touching bodies count as overlapping.
+    """
+    positions = np.asarray(positions, np.float64)
+    heading = np.asarray(heading, np.float64)
+    is_vehicle = np.asarray(is_vehicle, bool)
+    valid = np.asarray(valid, bool)
+    steps, cols = np.nonzero(valid)
+    if steps.shape[0] < 2:
+        return np.zeros((0, 3), np.int64)
+    grow = 0.5 * float(margin)
+    half_l, half_w = 0.5 * VEHICLE_LENGTH + grow, 0.5 * VEHICLE_WIDTH + grow
+    radius = PEDESTRIAN_RADIUS + grow
+    reach = 2.0 * float(np.hypot(half_l, half_w)) + _EPS  # the largest centre distance of two touching bodies
+    xy = positions[steps, cols]
+    a, b = _close_pairs(xy, steps, reach)
+    if a.shape[0] == 0:
+        return np.zeros((0, 3), np.int64)
+    t, i, j = steps[a], cols[a], cols[b]
+    d = xy[b] - xy[a]
+    veh_i, veh_j = is_vehicle[i], is_vehicle[j]
+    hit = np.zeros(a.shape[0], bool)
+    both = veh_i & veh_j
     if both.any():
-        hit[both] = boxes_overlap(xy[i[both]], heading[i[both]], xy[j[both]], heading[j[both]], margin)
-    mixed = vi != vj
-    if mixed.any():
-        box = np.where(vi[mixed], i[mixed], j[mixed])
-        disc = np.where(vi[mixed], j[mixed], i[mixed])
-        hit[mixed] = disc_box_overlap(xy[disc], xy[box], heading[box], margin)
-    return np.sort(pairs[hit], axis=1)  # pedestrians pass each other: no walker-walker pairs
+        hit[both] = _boxes_overlap(
+            d[both], heading[t[both], i[both]], heading[t[both], j[both]], half_l, half_w
+        )
+    box_disc = veh_i & ~veh_j  # box i, disc j: offset of the disc from the box is d
+    if box_disc.any():
+        hit[box_disc] = _box_disc_overlap(
+            d[box_disc], heading[t[box_disc], i[box_disc]], half_l, half_w, radius
+        )
+    disc_box = ~veh_i & veh_j  # disc i, box j: offset of the disc from the box is -d
+    if disc_box.any():
+        hit[disc_box] = _box_disc_overlap(
+            -d[disc_box], heading[t[disc_box], j[disc_box]], half_l, half_w, radius
+        )
+    discs = ~veh_i & ~veh_j
+    if discs.any():
+        hit[discs] = (d[discs] ** 2).sum(1) <= (2 * radius + _EPS) ** 2
+    t, i, j = t[hit], i[hit], j[hit]
+    out = np.column_stack([t, np.minimum(i, j), np.maximum(i, j)]).astype(np.int64)
+    return out[np.lexsort((out[:, 2], out[:, 1], out[:, 0]))]
+
+
+def overlapping(xy: np.ndarray, heading: np.ndarray, is_vehicle: np.ndarray) -> np.ndarray:
+    """(P, 2) index pairs i < j of bodies at one moment (centres (N, 2), headings (N,), is_vehicle (N,)) that
+    overlap: vehicle-vehicle and vehicle-pedestrian (pedestrians walk past each other)."""
+    n = xy.shape[0]
+    pairs = overlapping_pairs(xy[None], heading[None], is_vehicle, np.ones((1, n), bool))[:, 1:]
+    return pairs[is_vehicle[pairs[:, 0]] | is_vehicle[pairs[:, 1]]]

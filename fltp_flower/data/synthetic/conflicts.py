@@ -4,8 +4,9 @@ A conflict is a pair of lanes (i, j) whose centerlines come closer than `CONFLIC
 (crossing, merging or diverging inside a junction), that are not one after the other on a route and not
 side-by-side neighbours. Each conflict is stored twice (i, j) and (j, i) as a directed row with the arc-length
 interval [enter, leave] of the zone on lane i. Priority (who yields): a lane entered from a stop sign or a
-give-way line yields to every other; a left turn yields to straight and right movements; equal ranks are
-first come, first served (by time to arrival, ties by vehicle slot).
+give-way line yields to every lane that has none; a left turn yields to straight and right movements; equal ranks are
+first come, first served (by time to arrival; on an exact tie both may go, and zone occupancy and
+the overlap guarantee of `traffic.py` settle it).
 
 Crosswalks are zones too: for each crosswalk, the lanes that cross it and the interval on each.
 """

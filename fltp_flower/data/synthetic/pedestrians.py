@@ -104,6 +104,7 @@ class Pedestrians:
         """Put `walkers` back where they were before the last step."""
         edge, s, sign = self._before
         self.edge[walkers], self.s[walkers], self.sign[walkers] = edge[walkers], s[walkers], sign[walkers]
+        self._heading = self._direction_angle()
 
     def positions(self) -> np.ndarray:
         """(Q, 2) xy of every walker."""

@@ -105,8 +105,8 @@ class _Traffic:
     _STATE = (
         "active", "parked", "uid", "lane", "s", "speed", "shift0", "lc_t", "lc_T", "next1", "next2",
         "wait", "cooldown", "heading", "kerb", "park_slot", "hesitate", "blocked_s", "still_s",
-        "was_blocked",
-    )  # fmt: skip
+        "was_blocked", "bias", "cut", "factor", "headway", "critical_gap",
+    )  # fmt: skip  (everything a put-back restores, driver traits included: a freed slot may be refilled)
 
     def __init__(self, net: RoadNetwork, style: CityStyle, cfg: SimConfig, rng: np.random.Generator) -> None:
         self.net, self.style, self.cfg, self.rng = net, style, cfg, rng
@@ -408,6 +408,7 @@ class _Traffic:
             )
         net, style, rng = self.net, self.style, self.rng
         before = {name: getattr(self, name).copy() for name in self._STATE}
+        self._was_active = before["active"]
         old_xy = self.xy
         keys, speeds, slots, lanes = self._entries()
         peds.step(DT, self.crossing_clear(keys, speeds, lanes))
@@ -517,8 +518,14 @@ class _Traffic:
             for name in self._STATE:
                 getattr(self, name)[cars] = before[name][cars]
             self.speed[cars] = 0.0
-            self.heading[cars] = before["heading"][cars]
+            self._retake_kerb_slots()
             peds.hold(walkers)
+
+    def _retake_kerb_slots(self) -> None:
+        """Kerb slots taken = those parked cars stand in or cars are pulling into (after a put-back)."""
+        self.slot_taken[:] = False
+        self.slot_taken[self.kerb[self.active & (self.kerb >= 0)]] = True
+        self.slot_taken[self.park_slot[self.active & (self.park_slot >= 0)]] = True
 
     def _remove(self, slots: np.ndarray) -> None:
         if slots.shape[0] == 0:
@@ -605,13 +612,13 @@ class _Traffic:
         order = np.argsort(net.kerb_lane, kind="stable")
         kl, ks = net.kerb_lane[order], net.kerb_s[order]
         lane, s = self.lane[cand], self.s[cand]
-        j = np.searchsorted(kl * _KEY + ks, lane * _KEY + s + 12.0)
-        j = np.minimum(j, kl.shape[0] - 1)
+        j_ahead = np.searchsorted(kl * _KEY + ks, lane * _KEY + s + 12.0)
+        j = np.minimum(j_ahead, kl.shape[0] - 1)
         slot = order[j]
         rear = order[np.maximum(j - 1, 0)]
         rear_free = (j == 0) | (kl[np.maximum(j - 1, 0)] != lane) | (ks[j] - ks[np.maximum(j - 1, 0)] > 8.0)
         rear_free |= ~self.slot_taken[rear]
-        ok = (kl[j] == lane) & (ks[j] - s < 30.0) & ~self.slot_taken[slot] & rear_free
+        ok = (j_ahead < kl.shape[0]) & (kl[j] == lane) & (ks[j] - s < 30.0) & ~self.slot_taken[slot] & rear_free
         cand, slot = cand[ok], slot[ok]
         slot, first = np.unique(slot, return_index=True)
         cand = cand[first]
@@ -657,7 +664,7 @@ class _Traffic:
             start = net.points[lanes_new, 0]
             near = np.linalg.norm(start[:, None] - live[None], axis=2).min(axis=1, initial=np.inf)
             lanes_new, room = lanes_new[near > 6.0], room[near > 6.0]
-        free = np.flatnonzero(~self.active)[: lanes_new.shape[0]]
+        free = np.flatnonzero(~self.active & ~self._was_active)[: lanes_new.shape[0]]  # not freed this step
         lanes_new, room = lanes_new[: free.shape[0]], room[: free.shape[0]]
         if free.shape[0] == 0:
             return

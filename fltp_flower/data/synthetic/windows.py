@@ -7,7 +7,7 @@ still is kept only rarely (in about STATIONARY_SHARE of a cut's scenes). The AV 
 parked) near the focal agent, moving when one is.
 
 Before anything random is drawn for it, a scene's ground truth (every body in sensor range at every step)
-is checked for overlapping bodies (`overlap.overlapping_pairs`; pairs of two pedestrians, who walk past each
+is checked for overlapping bodies (`bodies.overlapping_pairs`; pairs of two pedestrians, who walk past each
 other in the simulation, do not count) and the scene is dropped if any overlap (`rejected_overlap`).
 
 The sensor model, applied to ground truth, imitates a tracker on the AV:
@@ -40,7 +40,7 @@ from scipy.signal import lfilter
 from fltp_flower.data.argoverse_v1 import VectorMap
 from fltp_flower.data.scene import NUM_STEPS, LaneMap, Scene
 from fltp_flower.data.synthetic.network import TURN_LEFT, TURN_RIGHT, RoadNetwork
-from fltp_flower.data.synthetic.overlap import overlapping_pairs
+from fltp_flower.data.synthetic.bodies import overlapping_pairs
 from fltp_flower.data.synthetic.traffic import DT, VEHICLE_LENGTH, VEHICLE_WIDTH, SimRecord
 
 CATEGORIES = ("left", "right", "junction", "other")
@@ -487,7 +487,11 @@ class SceneCutter:
         fast, slow = _ar1(eps[0], NOISE_FAST_RHO), _ar1(eps[1], NOISE_SLOW_RHO)
         mix = np.sqrt(1 - slow_share)[:, None, None] * fast + np.sqrt(slow_share)[:, None, None] * slow
         # a tracker's box centre wanders more along the object than across it: mix holds (along, across)
-        motion = np.gradient(positions, axis=1)
+        steps = np.arange(T)[None]  # invalid steps take the nearest valid position, so fragment ends are one-sided
+        last = np.maximum.accumulate(np.where(valid, steps, -1), axis=1)
+        nxt = np.flip(np.minimum.accumulate(np.flip(np.where(valid, steps, T), axis=1), axis=1), axis=1)
+        fill = np.where(last >= 0, last, np.minimum(nxt, T - 1))
+        motion = np.gradient(np.take_along_axis(positions, fill[..., None], axis=1), axis=1)
         norm = np.sqrt((motion**2).sum(-1, keepdims=True))
         along = np.where(norm > 1e-3, motion / np.maximum(norm, 1e-9), np.array([1.0, 0.0]))
         across = np.stack([-along[..., 1], along[..., 0]], axis=-1)
