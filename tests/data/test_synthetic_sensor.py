@@ -1,4 +1,4 @@
-"""The synthetic scenes' sensor model (`synthetic.windows`) and the body-overlap test (`synthetic.overlap`):
+"""The synthetic scenes' sensor model (`synthetic.windows`) and the body-overlap test (`synthetic.bodies`):
 hand-made boxes and discs, tracker noise / dropouts / id switches / timestamps on generated scenes, the
 `noise=False` twin of a scene, and the v1 reader on irregular timestamps."""
 
@@ -13,8 +13,8 @@ from scipy.signal import savgol_filter
 from fltp_flower.data.argoverse_v1 import read_sequence_csv, write_sequence_csv
 from fltp_flower.data.scene import NUM_STEPS, Scene
 from fltp_flower.data.synthetic import CITY_STYLES, city_network, generate_scenes
-from fltp_flower.data.synthetic.generate import city_vector_map
 from fltp_flower.data.synthetic.bodies import overlapping_pairs
+from fltp_flower.data.synthetic.generate import city_vector_map
 from fltp_flower.data.synthetic.traffic import DT, SimConfig, SimRecord, simulate
 from fltp_flower.data.synthetic.windows import (
     EPOCH,

@@ -98,7 +98,7 @@ def test_vehicles_move_continuously_and_enter_along_their_lane(run):
     vehicle's heading is its direction of motion or, standing or just entered, its lane's direction."""
     _, net, _, steps = run
     for a, b in zip(steps[:-1], steps[1:]):
-        same, ia, ib = np.intersect1d(a["uid"], b["uid"], return_indices=True)
+        _, ia, ib = np.intersect1d(a["uid"], b["uid"], return_indices=True)
         step = np.linalg.norm(b["xy"][ib] - a["xy"][ia], axis=1)
         assert step.max(initial=0.0) < 2.6  # 20 m/s at most, plus a lateral shift
         new = ~np.isin(b["uid"], a["uid"]) & ~b["parked"]
@@ -147,7 +147,7 @@ def test_lane_changes_move_sideways_smoothly(run):
     _, _, _, steps = run
     jumps = []
     for a, b in zip(steps[:-1], steps[1:]):
-        same, ia, ib = np.intersect1d(a["uid"], b["uid"], return_indices=True)
+        _, ia, ib = np.intersect1d(a["uid"], b["uid"], return_indices=True)
         keep = ~a["parked"][ia] & ~b["parked"][ib] & (a["lane"][ia] == b["lane"][ib])
         jumps.append(np.abs(b["shift"][ib] - a["shift"][ia])[keep])
     jumps = np.concatenate(jumps)

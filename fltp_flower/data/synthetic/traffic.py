@@ -23,7 +23,7 @@ from fltp_flower.data.synthetic.conflicts import conflicts_of
 from fltp_flower.data.synthetic.network import TURN_LEFT, TURN_RIGHT, RoadNetwork
 from fltp_flower.data.synthetic.pedestrians import Pedestrians
 
-__all__ = ["DT", "VEHICLE_LENGTH", "VEHICLE_WIDTH", "PEDESTRIAN_RADIUS", "SimConfig", "SimRecord", "simulate"]
+__all__ = ["DT", "PEDESTRIAN_RADIUS", "VEHICLE_LENGTH", "VEHICLE_WIDTH", "SimConfig", "SimRecord", "simulate"]
 
 DT = 0.1  # s, Argoverse's 10 Hz
 MIN_GAP = 2.0  # IDM s0, m
@@ -406,7 +406,7 @@ class _Traffic:
             peds = self._nobody = getattr(self, "_nobody", None) or Pedestrians(
                 self.net, 0.0, np.random.default_rng(0), first_uid=10**9
             )
-        net, style, rng = self.net, self.style, self.rng
+        style, rng = self.style, self.rng
         before = {name: getattr(self, name).copy() for name in self._STATE}
         self._was_active = before["active"]
         old_xy = self.xy
@@ -543,7 +543,7 @@ class _Traffic:
         lane = np.where(self.active, self.lane, 0)
         left, right = net.left_row[lane], net.right_row[lane]
         blocked = (gap < 30.0) & (self.speed < 0.8 * net.speed_limit[lane] * self.factor)
-        # before a junction drivers move to the lane their turn leaves from
+        # more lane changes on the approach to a junction (the route is then drawn from the new lane's movements)
         approach = net.lanes.is_intersection[np.maximum(self.next2, 0)] & (self.next2 >= 0)
         rate = np.where(blocked, 0.4, np.where(approach, 0.12, self.style.lane_change_rate))
         want = (
@@ -587,7 +587,6 @@ class _Traffic:
         if net.kerb_slots.shape[0] == 0 or keys.shape[0] == 0:
             return
         every = DT * LANE_CHANGE_EVERY
-        n = keys.shape[0]
         out = np.flatnonzero(self.parked & (rng.random(self.parked.shape[0]) < PULL_OUT_RATE * every))
         if out.shape[0]:
             lane, s = self.lane[out], self.s[out]

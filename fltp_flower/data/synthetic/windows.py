@@ -39,8 +39,8 @@ from scipy.signal import lfilter
 
 from fltp_flower.data.argoverse_v1 import VectorMap
 from fltp_flower.data.scene import NUM_STEPS, LaneMap, Scene
-from fltp_flower.data.synthetic.network import TURN_LEFT, TURN_RIGHT, RoadNetwork
 from fltp_flower.data.synthetic.bodies import overlapping_pairs
+from fltp_flower.data.synthetic.network import TURN_LEFT, TURN_RIGHT, RoadNetwork
 from fltp_flower.data.synthetic.traffic import DT, VEHICLE_LENGTH, VEHICLE_WIDTH, SimRecord
 
 CATEGORIES = ("left", "right", "junction", "other")
