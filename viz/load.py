@@ -14,7 +14,7 @@ from typing import Any
 import pandas as pd
 
 from fltp_flower.data.errors import DataError
-from fltp_flower.recording.mcap_log import read_log, read_metadata
+from fltp_flower.recording.mcap_log import read_metadata, read_run_log
 
 MCAP_NAME = "rounds.mcap"
 RRD_NAME = "recording.rrd"
@@ -94,9 +94,10 @@ def _frame(rows: list[dict[str, Any]], columns: list[str]) -> pd.DataFrame:
 
 
 def load_run(run: str | Path) -> RunData:
-    """Read a RUN's round log (a torn file gives its complete rounds)."""
+    """Read a RUN's round log (a torn file gives its complete rounds); DataError naming the file when it is
+    not a readable round log (missing, empty, random bytes, cut off before any record, another MCAP)."""
     paths = run_paths(run)
-    log = read_log(paths.mcap)
+    log = read_run_log(paths.mcap)
     run_msg = log.get("/fl/run") or [{}]
     config = dict(run_msg[0].get("config", {}))
     metadata = read_metadata(paths.mcap)

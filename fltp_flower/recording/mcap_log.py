@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import os
+import struct
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -139,6 +140,42 @@ def read_log(path: str | Path) -> dict[str, list[dict[str, Any]]]:
     return out
 
 
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+def read_run_log(path: str | Path) -> dict[str, list[dict[str, Any]]]:
+    """`read_log` for a file that must be a run's round log: DataError naming the file when it is missing,
+    empty, not an MCAP file, cut off before its first complete record, unreadable, or not an fltp round log
+    (no /fl/run message). A log torn after its first complete chunk (a killed run) is read as `read_log` does."""
+    from fltp_flower.data.errors import DataError  # (keeps this module free of the data package at import)
+
+    path = Path(path)
+    try:
+        with path.open("rb") as f:
+            head = f.read(len(MCAP_MAGIC))
+    except OSError as exc:
+        raise DataError(path, f"cannot read the round log ({exc.strerror or exc})") from None
+    if not head:
+        raise DataError(path, "empty file, not a round log")
+    if head != MCAP_MAGIC:
+        raise DataError(path, "not an MCAP file (wrong magic bytes)")
+    out: dict[str, list[dict[str, Any]]] = {topic: [] for topic in SCHEMAS}
+    try:
+        for topic, _, body in iter_log(path):
+            out.setdefault(topic, []).append(body)
+    except McapError:
+        out["__torn__"] = [{}]
+    except (ValueError, struct.error, EOFError, UnicodeDecodeError):  # torn inside a record
+        if not any(out.values()):
+            raise DataError(path, "truncated or corrupt: cut off before its first complete round-log record") from None
+        out["__torn__"] = [{}]
+    if not out.get("/fl/run"):
+        if out.get("__torn__"):
+            raise DataError(path, "truncated or corrupt: cut off before its first complete round-log record")
+        raise DataError(path, "not an fltp round log (no /fl/run message)")
+    return out
+
+
 def read_metadata(path: str | Path) -> dict[str, str]:
     """The "run" metadata record (empty when absent or torn before it)."""
     with Path(path).open("rb") as f:
@@ -147,7 +184,7 @@ def read_metadata(path: str | Path) -> dict[str, str]:
             for record in reader.iter_metadata():
                 if record.name == "run":
                     return dict(record.metadata)
-        except McapError:
+        except (McapError, struct.error, ValueError, EOFError):  # torn before the record
             pass
     return {}
 
