@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import csv
 import os
+import pickle
+import zipfile
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -12,6 +14,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
+from fltp_flower.data.errors import DataError
 from fltp_flower.data.files import atomic_write
 from fltp_flower.models.registry import ModelFamily
 from fltp_flower.training import default_device, evaluate, make_optimizer, run_epoch
@@ -102,10 +105,32 @@ def train_central(
     return metrics
 
 
+_UNREADABLE = (RuntimeError, EOFError, ValueError, OSError, KeyError, IndexError, AttributeError, ImportError,
+               pickle.UnpicklingError, zipfile.BadZipFile)  # what torch.load raises, by the kind of damage
+
+
 def load_checkpoint(path: Path, family_of: object) -> tuple[ModelFamily, torch.nn.Module]:
-    """A model from a `last.pt`/`best.pt` written here; `family_of(name)` gives its ModelFamily."""
-    state = torch.load(path, weights_only=False, map_location="cpu")  # also a checkpoint written on a GPU
-    family = family_of(state["model_name"])  # type: ignore[operator]
+    """A model from a `last.pt`/`best.pt` written here; `family_of(name)` gives its ModelFamily. DataError
+    naming the file when it is missing, empty, unreadable (truncated, random bytes) or not such a checkpoint."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(path, "no such checkpoint file")
+    if path.stat().st_size == 0:
+        raise DataError(path, "empty file, not a checkpoint")
+    try:
+        state = torch.load(path, weights_only=False, map_location="cpu")  # also a checkpoint written on a GPU
+    except _UNREADABLE as exc:
+        raise DataError(path, f"not a readable checkpoint (truncated or corrupt: {type(exc).__name__})") from None
+    if not isinstance(state, dict) or not isinstance(state.get("model_name"), str) or "model" not in state:
+        raise DataError(path, "not an fltp checkpoint (no model_name and model entries)")
+    try:
+        family = family_of(state["model_name"])  # type: ignore[operator]
+    except (KeyError, ValueError) as exc:
+        raise DataError(path, f"unknown model {state['model_name']!r} ({exc})") from None
     model = family.build(dropout=0.0)
-    model.load_state_dict(state["model"])
+    try:
+        model.load_state_dict(state["model"])
+    except (RuntimeError, TypeError, AttributeError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise DataError(path, f"weights do not fit {family.name}: {first}") from None
     return family, model

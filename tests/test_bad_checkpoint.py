@@ -1,0 +1,71 @@
+"""`fltp evaluate` on a checkpoint that is not a readable fltp checkpoint: exit 2 with one line naming the file
+and the problem, before any data is touched."""
+
+from __future__ import annotations
+
+import io
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from fltp_flower.cli import main
+from fltp_flower.models.registry import model_family
+
+
+@pytest.fixture(scope="module")
+def good(tmp_path_factory) -> Path:
+    """A real checkpoint in the layout `train-central` writes (model name + weights)."""
+    path = tmp_path_factory.mktemp("ckpt") / "best.pt"
+    family = model_family("hivt-64")
+    torch.save({"model_name": family.name, "model": family.build(dropout=0.0).state_dict()}, path)
+    return path
+
+
+def _bad(kind: str, folder: Path, good: Path) -> Path:
+    path = folder / f"{kind}.pt"
+    if kind == "empty":
+        path.write_bytes(b"")
+    elif kind == "truncated":
+        path.write_bytes(good.read_bytes()[:4000])
+    elif kind == "random-bytes":
+        path.write_bytes(np.random.default_rng(0).bytes(4096))
+    elif kind == "wrong-kind":
+        torch.save({"weights": [1, 2, 3]}, path)
+    elif kind == "wrong-model":
+        state = torch.load(good, weights_only=False)
+        torch.save({"model_name": "hivt-128", "model": state["model"]}, path)
+    return path
+
+
+PROBLEM = {
+    "missing": "no such checkpoint file",
+    "empty": "empty file",
+    "truncated": "not a readable checkpoint",
+    "random-bytes": "not a readable checkpoint",
+    "wrong-kind": "not an fltp checkpoint",
+    "wrong-model": "weights do not fit hivt-128",
+}
+
+
+@pytest.mark.parametrize("kind", sorted(PROBLEM))
+def test_evaluate_refuses_a_bad_checkpoint_in_one_line(kind, good, tmp_path, monkeypatch, capsys):
+    bad = _bad(kind, tmp_path, good)
+    monkeypatch.setenv("FLTP_DATA_HOME", str(tmp_path / "home"))
+    monkeypatch.setattr(sys, "argv", ["fltp", "evaluate", str(bad), "--data", "synthetic:tiny"])
+    monkeypatch.setattr(sys, "stdin", io.StringIO(""))
+    with pytest.raises(SystemExit) as ended:
+        main()
+    assert ended.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(bad) in err[0] and PROBLEM[kind] in err[0], err
+    assert not (tmp_path / "home").exists()  # refused before any data was generated or read
+
+
+def test_a_good_checkpoint_loads(good):
+    from fltp_flower.central import load_checkpoint
+
+    family, model = load_checkpoint(good, model_family)
+    assert family.name == "hivt-64" and sum(p.numel() for p in model.parameters()) == 653_369
