@@ -75,6 +75,8 @@ def train_central(
         scheduler.load_state_dict(state["scheduler"])
         start_epoch, best = state["epoch"] + 1, state["best_minFDE"]
         torch.set_rng_state(state["torch_rng"].cpu())
+        if state.get("cuda_rng") is not None and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all(state["cuda_rng"])
     elif metrics_path.exists():
         metrics_path.unlink()
     metrics: dict[str, float] = {}
@@ -95,6 +97,7 @@ def train_central(
             "epoch": epoch,
             "best_minFDE": min(best, metrics["minFDE"]),
             "torch_rng": torch.get_rng_state(),
+            "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
             "model_name": family.name,
             "config": asdict(cfg),
         }
@@ -105,7 +108,7 @@ def train_central(
     return metrics
 
 
-_UNREADABLE = (RuntimeError, EOFError, ValueError, OSError, KeyError, IndexError, AttributeError, ImportError,
+UNREADABLE_ERRORS = (RuntimeError, EOFError, ValueError, OSError, KeyError, IndexError, AttributeError, ImportError,
                pickle.UnpicklingError, zipfile.BadZipFile)  # what torch.load raises, by the kind of damage
 
 
@@ -119,7 +122,7 @@ def load_checkpoint(path: Path, family_of: object) -> tuple[ModelFamily, torch.n
         raise DataError(path, "empty file, not a checkpoint")
     try:
         state = torch.load(path, weights_only=False, map_location="cpu")  # also a checkpoint written on a GPU
-    except _UNREADABLE as exc:
+    except UNREADABLE_ERRORS as exc:
         raise DataError(path, f"not a readable checkpoint (truncated or corrupt: {type(exc).__name__})") from None
     if not isinstance(state, dict) or not isinstance(state.get("model_name"), str) or "model" not in state:
         raise DataError(path, "not an fltp checkpoint (no model_name and model entries)")

@@ -29,7 +29,7 @@ def _bad(kind: str, folder: Path, good: Path) -> Path:
     if kind == "empty":
         path.write_bytes(b"")
     elif kind == "truncated":
-        path.write_bytes(good.read_bytes()[:4000])
+        path.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
     elif kind == "random-bytes":
         path.write_bytes(np.random.default_rng(0).bytes(4096))
     elif kind == "wrong-kind":
@@ -69,3 +69,25 @@ def test_a_good_checkpoint_loads(good):
 
     family, model = load_checkpoint(good, model_family)
     assert family.name == "hivt-64" and sum(p.numel() for p in model.parameters()) == 653_369
+
+
+@pytest.mark.parametrize("kind", ["empty", "truncated", "random-bytes", "wrong-kind"])
+def test_resume_refuses_a_corrupt_run_checkpoint_before_any_round(kind, tmp_path):
+    """The ServerApp's resume check (called before it waits for clients) names checkpoint.pt and the problem."""
+    import json
+
+    from fltp_flower.serverapp.app import resume_checkpoint
+
+    run = tmp_path / "run"
+    run.mkdir()
+    config = {"strategy": "fltp-dr", "seed": 0}
+    (run / "config.json").write_text(json.dumps({"run-config": config}))
+    good = tmp_path / "good.pt"
+    torch.save({"round": 2, "arrays": {}, "strategy": {}, "best_minFDE": 3.0}, good)
+    assert resume_checkpoint(run, config)[1] is not None  # no checkpoint.pt yet
+    _bad(kind, tmp_path, good).rename(run / "checkpoint.pt")
+    checkpoint, problem = resume_checkpoint(run, config)
+    assert checkpoint is None and str(run / "checkpoint.pt") in problem
+    good.rename(run / "checkpoint.pt")
+    checkpoint, problem = resume_checkpoint(run, config)
+    assert problem is None and checkpoint["round"] == 2

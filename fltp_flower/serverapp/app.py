@@ -19,6 +19,7 @@ from flwr.serverapp import Grid, ServerApp
 from fltp_flower import __version__
 from fltp_flower.central import save_atomic
 from fltp_flower.config import RunConfig, runs_home
+from fltp_flower.data.errors import DataError
 from fltp_flower.data.files import atomic_write_text
 from fltp_flower.data.manifest import read_manifest
 from fltp_flower.recording.mcap_log import RoundLog, copy_rounds
@@ -60,6 +61,18 @@ def _resume_problem(out: Path, run_config: dict) -> str | None:
     return f"the run config differs in {changed}; pass the same config plus resume" if changed else None
 
 
+def resume_checkpoint(out: Path, run_config: dict) -> tuple[dict | None, str | None]:
+    """The checkpoint to resume `out` from, or None and why not (checked before any round starts: a config
+    that differs, a missing, torn or corrupt checkpoint.pt)."""
+    problem = _resume_problem(out, run_config)
+    if problem:
+        return None, problem
+    try:
+        return load_checkpoint(out / "checkpoint.pt"), None
+    except DataError as exc:
+        return None, str(exc)
+
+
 def _open_log(out: Path, cfg: RunConfig, run_id: int, resumed_round: int) -> RoundLog:
     meta = {"strategy": cfg.strategy, "model": cfg.model, "seed": cfg.seed, "run-id": run_id}
     path = out / "rounds.mcap"
@@ -81,11 +94,10 @@ def main(grid: Grid, context: Context) -> None:
     checkpoint = None
     if cfg.resume:
         out = Path(cfg.resume).expanduser()
-        problem = _resume_problem(out, run_config)
-        if problem:
+        checkpoint, problem = resume_checkpoint(out, run_config)
+        if checkpoint is None:
             print(f"[fltp] cannot resume {out}: {problem}", flush=True)
             return
-        checkpoint = load_checkpoint(out / "checkpoint.pt")
         print(f"[fltp] run {context.run_id}: resuming {out} after round {checkpoint['round']}", flush=True)
     else:
         out = output_dir(cfg, context.run_id)

@@ -11,9 +11,10 @@ from typing import Any
 import torch
 from flwr.app import ArrayRecord
 
-from fltp_flower.central import save_atomic
+from fltp_flower.central import UNREADABLE_ERRORS, save_atomic
 from fltp_flower.config import RunConfig
 from fltp_flower.corpus import Corpus, ensure_manifest, open_corpus, validation_samples
+from fltp_flower.data.errors import DataError
 from fltp_flower.data.manifest import Manifest, read_manifest
 from fltp_flower.models.registry import ModelFamily, model_family
 from fltp_flower.recording.mcap_log import RoundLog
@@ -101,5 +102,21 @@ def save_round(server_round: int, arrays: ArrayRecord, strategy: Any, state: Run
     round_log.flush()
 
 
+CHECKPOINT_KEYS = ("round", "arrays", "strategy", "best_minFDE")
+
+
 def load_checkpoint(path: Path) -> dict[str, Any]:
-    return torch.load(path, weights_only=False)
+    """A run's `checkpoint.pt` (what `save_round` writes); DataError naming the file when it is missing, empty,
+    unreadable (truncated, random bytes) or not such a checkpoint."""
+    path = Path(path)
+    if not path.is_file() or path.stat().st_size == 0:
+        raise DataError(path, "missing or empty checkpoint")
+    try:
+        state = torch.load(path, weights_only=False, map_location="cpu")
+    except UNREADABLE_ERRORS as exc:
+        raise DataError(path, f"not a readable checkpoint (truncated or corrupt: {type(exc).__name__})") from None
+    if not isinstance(state, dict) or any(k not in state for k in CHECKPOINT_KEYS):
+        raise DataError(path, f"not a run checkpoint (needs {', '.join(CHECKPOINT_KEYS)})")
+    if not isinstance(state["round"], int) or state["round"] < 0:
+        raise DataError(path, f"bad round {state['round']!r}")
+    return state
