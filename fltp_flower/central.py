@@ -112,18 +112,24 @@ UNREADABLE_ERRORS = (RuntimeError, EOFError, ValueError, OSError, KeyError, Inde
                pickle.UnpicklingError, zipfile.BadZipFile)  # what torch.load raises, by the kind of damage
 
 
-def load_checkpoint(path: Path, family_of: object) -> tuple[ModelFamily, torch.nn.Module]:
-    """A model from a `last.pt`/`best.pt` written here; `family_of(name)` gives its ModelFamily. DataError
-    naming the file when it is missing, empty, unreadable (truncated, random bytes) or not such a checkpoint."""
-    path = Path(path)
+def read_checkpoint_file(path: Path) -> object:
+    """The object saved in a checkpoint file (on the CPU, also when written on a GPU); DataError naming the file
+    when it is missing, empty or unreadable (truncated, random bytes)."""
     if not path.is_file():
         raise DataError(path, "no such checkpoint file")
     if path.stat().st_size == 0:
         raise DataError(path, "empty file, not a checkpoint")
     try:
-        state = torch.load(path, weights_only=False, map_location="cpu")  # also a checkpoint written on a GPU
+        return torch.load(path, weights_only=False, map_location="cpu")
     except UNREADABLE_ERRORS as exc:
         raise DataError(path, f"not a readable checkpoint (truncated or corrupt: {type(exc).__name__})") from None
+
+
+def load_checkpoint(path: Path, family_of: object) -> tuple[ModelFamily, torch.nn.Module]:
+    """A model from a `last.pt`/`best.pt` written here; `family_of(name)` gives its ModelFamily. DataError
+    naming the file when it is missing, empty, unreadable (truncated, random bytes) or not such a checkpoint."""
+    path = Path(path)
+    state = read_checkpoint_file(path)
     if not isinstance(state, dict) or not isinstance(state.get("model_name"), str) or "model" not in state:
         raise DataError(path, "not an fltp checkpoint (no model_name and model entries)")
     try:

@@ -3,15 +3,13 @@ and the problem, before any data is touched."""
 
 from __future__ import annotations
 
-import io
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from support.cli import failing_cli
 
-from fltp_flower.cli import main
 from fltp_flower.models.registry import model_family
 
 
@@ -54,12 +52,8 @@ PROBLEM = {
 def test_evaluate_refuses_a_bad_checkpoint_in_one_line(kind, good, tmp_path, monkeypatch, capsys):
     bad = _bad(kind, tmp_path, good)
     monkeypatch.setenv("FLTP_DATA_HOME", str(tmp_path / "home"))
-    monkeypatch.setattr(sys, "argv", ["fltp", "evaluate", str(bad), "--data", "synthetic:tiny"])
-    monkeypatch.setattr(sys, "stdin", io.StringIO(""))
-    with pytest.raises(SystemExit) as ended:
-        main()
-    assert ended.value.code == 2
-    err = capsys.readouterr().err.strip().splitlines()
+    code, err = failing_cli(["evaluate", str(bad), "--data", "synthetic:tiny"], monkeypatch, capsys)
+    assert code == 2
     assert len(err) == 1 and str(bad) in err[0] and PROBLEM[kind] in err[0], err
     assert not (tmp_path / "home").exists()  # refused before any data was generated or read
 

@@ -28,6 +28,8 @@ from mcap.reader import NonSeekingReader
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import Writer
 
+from fltp_flower.data.errors import DataError
+
 _NUM = {"type": "number"}
 _INT = {"type": "integer"}
 _IDS = {"type": "array", "items": _INT}
@@ -131,11 +133,16 @@ def iter_log(path: str | Path) -> Iterator[tuple[str, int, dict[str, Any]]]:
 def read_log(path: str | Path) -> dict[str, list[dict[str, Any]]]:
     """All messages of a round log by topic, in write order. A torn file (killed run) yields every complete
     chunk; the result's key "__torn__" is [{}] when the tail was cut off."""
+    return _by_topic(path)
+
+
+def _by_topic(path: str | Path, torn: tuple[type[Exception], ...] = (McapError,)) -> dict[str, list[dict[str, Any]]]:
+    """Messages by topic; an exception of `torn` ends the read and marks the result "__torn__"."""
     out: dict[str, list[dict[str, Any]]] = {topic: [] for topic in SCHEMAS}
     try:
         for topic, _, body in iter_log(path):
             out.setdefault(topic, []).append(body)
-    except McapError:
+    except torn:
         out["__torn__"] = [{}]
     return out
 
@@ -147,8 +154,6 @@ def read_run_log(path: str | Path) -> dict[str, list[dict[str, Any]]]:
     """`read_log` for a file that must be a run's round log: DataError naming the file when it is missing,
     empty, not an MCAP file, cut off before its first complete record, unreadable, or not an fltp round log
     (no /fl/run message). A log torn after its first complete chunk (a killed run) is read as `read_log` does."""
-    from fltp_flower.data.errors import DataError  # (keeps this module free of the data package at import)
-
     path = Path(path)
     try:
         with path.open("rb") as f:
@@ -159,16 +164,8 @@ def read_run_log(path: str | Path) -> dict[str, list[dict[str, Any]]]:
         raise DataError(path, "empty file, not a round log")
     if head != MCAP_MAGIC:
         raise DataError(path, "not an MCAP file (wrong magic bytes)")
-    out: dict[str, list[dict[str, Any]]] = {topic: [] for topic in SCHEMAS}
-    try:
-        for topic, _, body in iter_log(path):
-            out.setdefault(topic, []).append(body)
-    except McapError:
-        out["__torn__"] = [{}]
-    except (ValueError, struct.error, EOFError, UnicodeDecodeError):  # torn inside a record
-        if not any(out.values()):
-            raise DataError(path, "truncated or corrupt: cut off before its first complete round-log record") from None
-        out["__torn__"] = [{}]
+    # torn inside a record raises struct/value errors rather than McapError
+    out = _by_topic(path, (McapError, ValueError, struct.error, EOFError, UnicodeDecodeError))
     if not out.get("/fl/run"):
         if out.get("__torn__"):
             raise DataError(path, "truncated or corrupt: cut off before its first complete round-log record")

@@ -8,10 +8,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import torch
 from flwr.app import ArrayRecord
 
-from fltp_flower.central import UNREADABLE_ERRORS, save_atomic
+from fltp_flower.central import read_checkpoint_file, save_atomic
 from fltp_flower.config import RunConfig
 from fltp_flower.corpus import Corpus, ensure_manifest, open_corpus, validation_samples
 from fltp_flower.data.errors import DataError
@@ -109,12 +108,7 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
     """A run's `checkpoint.pt` (what `save_round` writes); DataError naming the file when it is missing, empty,
     unreadable (truncated, random bytes) or not such a checkpoint."""
     path = Path(path)
-    if not path.is_file() or path.stat().st_size == 0:
-        raise DataError(path, "missing or empty checkpoint")
-    try:
-        state = torch.load(path, weights_only=False, map_location="cpu")
-    except UNREADABLE_ERRORS as exc:
-        raise DataError(path, f"not a readable checkpoint (truncated or corrupt: {type(exc).__name__})") from None
+    state = read_checkpoint_file(path)
     if not isinstance(state, dict) or any(k not in state for k in CHECKPOINT_KEYS):
         raise DataError(path, f"not a run checkpoint (needs {', '.join(CHECKPOINT_KEYS)})")
     if not isinstance(state["round"], int) or state["round"] < 0:

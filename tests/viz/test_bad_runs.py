@@ -3,15 +3,13 @@ and the problem, and no output written."""
 
 from __future__ import annotations
 
-import io
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 from mcap.writer import Writer
+from support.cli import failing_cli
 
-from fltp_flower.cli import main
 from viz.load import load_run
 
 COMMANDS = {
@@ -63,12 +61,8 @@ PROBLEM = {
 def test_a_bad_run_file_is_one_line_and_no_output(command, kind, runs, tmp_path, monkeypatch, capsys):
     bad = _bad_file(kind, tmp_path, runs[0] / "rounds.mcap")
     out = tmp_path / f"out-{command}.png"
-    monkeypatch.setattr(sys, "argv", ["fltp", *COMMANDS[command](str(bad), str(out))])
-    monkeypatch.setattr(sys, "stdin", io.StringIO(""))
-    with pytest.raises(SystemExit) as ended:
-        main()
-    assert ended.value.code == 2
-    err = capsys.readouterr().err.strip().splitlines()
+    code, err = failing_cli(COMMANDS[command](str(bad), str(out)), monkeypatch, capsys)
+    assert code == 2
     assert len(err) == 1 and str(bad) in err[0] and PROBLEM[kind] in err[0], err
     assert not any(p.name.startswith("out-") for p in tmp_path.iterdir())
 

@@ -239,10 +239,14 @@ class _Traffic:
         self.bias[slots] = 0.0
         self.park_slot[slots] = -1
 
+    def _lane_change_profile(self) -> np.ndarray:
+        """(V,) lateral offset (m, left +) still left of a lane change or pull-out: cosine from shift0 to 0."""
+        return self.shift0 * _smooth(self.lc_t / self.lc_T)
+
     def _shift(self) -> np.ndarray:
         """(V,) lateral offset from the lane centerline: lane change / pull-out profile, driver bias, corner cut."""
         lane = np.where(self.active, self.lane, -1)
-        profile = self.shift0 * _smooth(self.lc_t / self.lc_T)
+        profile = self._lane_change_profile()
         pulling_in = self.park_slot >= 0
         if pulling_in.any():
             dist = self.kerb_s[self.park_slot] - self.s
@@ -306,7 +310,7 @@ class _Traffic:
         s2 = s1 - self.length[np.where(n1 >= 0, n1, -1)]
         ok1, ok2 = n1 >= 0, (n1 >= 0) & (n2 >= 0)
         # a vehicle changing lanes still blocks the lane it leaves while it is mostly in it
-        profile = self.shift0[moving] * _smooth(self.lc_t[moving] / self.lc_T[moving])
+        profile = self._lane_change_profile()[moving]
         origin = np.where(profile < 0, self.net.right_row[lane], self.net.left_row[lane])
         ok0 = (np.abs(profile) > 1.2) & (origin >= 0) & (self.kerb[moving] < 0)
         lanes = np.concatenate([lane, n1[ok1], n2[ok2], origin[ok0]])
