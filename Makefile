@@ -5,6 +5,7 @@ BIN := $(VENV)/bin
 export FLWR_TELEMETRY_ENABLED=0
 export FLWR_DISABLE_UPDATE_CHECK=1
 export FLWR_DISABLE_RUNTIME_DEPENDENCY_INSTALLATION=1
+export RAY_ACCEL_ENV_VAR_OVERRIDE_ON_ZERO=0
 export PATH := $(CURDIR)/$(VENV)/bin:$(PATH)
 
 .PHONY: install run stop test test-fast clean
@@ -18,9 +19,12 @@ $(BIN)/fltp: pyproject.toml
 
 install: $(BIN)/fltp
 
-# The main job: a federated FLTP-DR simulation on the built-in synthetic city (2 simulated vehicles).
+# The main job: a federated FLTP-DR simulation on the built-in synthetic city: 10 simulated vehicles, 3 trained
+# per round (1 by complexity, 2 by loss), starting from the shipped pretrained HiVT-64; 2 ClientApps at a time
+# on 2 cores (one CPU each).
 run: install
-	$(BIN)/flwr run . --stream --federation-config 'num-supernodes=2 client-resources-num-cpus=1'
+	$(BIN)/flwr run . --stream --run-config 'init="builtin:hivt-64"' \
+		--federation-config 'num-supernodes=10 client-resources-num-cpus=1'
 
 # `flwr run` leaves its local SuperLink running; end it (and its children) by PID.
 stop:

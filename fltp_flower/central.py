@@ -136,10 +136,15 @@ def load_checkpoint(path: Path, family_of: object) -> tuple[ModelFamily, torch.n
         family = family_of(state["model_name"])  # type: ignore[operator]
     except (KeyError, ValueError) as exc:
         raise DataError(path, f"unknown model {state['model_name']!r} ({exc})") from None
+    return family, fit_weights(path, family, state["model"])
+
+
+def fit_weights(path: Path, family: ModelFamily, weights: object) -> torch.nn.Module:
+    """A `family` model (eval dropout) with `weights` loaded; DataError naming `path` when they do not fit."""
     model = family.build(dropout=0.0)
     try:
-        model.load_state_dict(state["model"])
+        model.load_state_dict(weights)  # type: ignore[arg-type]
     except (RuntimeError, TypeError, AttributeError) as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise DataError(path, f"weights do not fit {family.name}: {first}") from None
-    return family, model
+    return model

@@ -133,10 +133,11 @@ def realism(source: str = typer.Argument(..., help="'synthetic:<preset>[:<seed>]
 
 def _central_data(data: str, manifest: Path | None, client: int | None, val_size: int, seed: int):
     """(corpus, train ids, validation ids, their strata): one client's partition of a manifest, or the whole
-    training split; the validation set is the manifest's, or the fixed mixed one drawn with `seed`."""
+    training split; the validation set is the manifest's or, without one, the very set a federated run with
+    this `seed` and `val_size` validates on (`run_validation`, as in its manifest)."""
     from fltp_flower.corpus import metadata, open_corpus
-    from fltp_flower.data.manifest import read_manifest
-    from fltp_flower.data.partition import STRATA, validation_set
+    from fltp_flower.data.manifest import read_manifest, run_validation
+    from fltp_flower.data.partition import STRATA
 
     if client is not None and manifest is None:
         _fail("--client needs --manifest (make one with `fltp data partition`)")
@@ -150,8 +151,8 @@ def _central_data(data: str, manifest: Path | None, client: int | None, val_size
     else:
         meta = metadata(corpus)
         train_ids = meta.loc[meta["split"] == "train", "seq_id"].tolist()
-        val = validation_set(meta, val_size, seed)
-        pairs = list(zip(val["seq_id"], val["stratum"]))
+        validation = run_validation(meta, val_size, seed)
+        pairs = [(i, s) for s in STRATA for i in validation[s]]
     return corpus, train_ids, [p[0] for p in pairs], [p[1] for p in pairs]
 
 
@@ -209,6 +210,10 @@ def evaluate_cmd(checkpoint: Path, data: str = typer.Option("synthetic:default",
 from viz.cli import viz_app  # noqa: E402 - the visualisation commands (viz/ package, shipped with this one)
 
 app.add_typer(viz_app, name="viz")
+
+from fltp_flower.experiments.cli import experiment_app  # noqa: E402
+
+app.add_typer(experiment_app, name="experiment")
 
 
 def main() -> None:

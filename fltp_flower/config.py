@@ -24,10 +24,10 @@ class RunConfig:
 
     strategy: str = "fltp-dr"
     model: str = "hivt-64"
-    num_server_rounds: int = 3
-    f1: float = 0.5
+    num_server_rounds: int = 5
+    f1: float = 0.3
     f2: float = 1.0
-    nu: int = 0
+    nu: int = 1
     local_epochs: int = 1
     batch_size: int = 16
     lr: float = 5e-4
@@ -46,6 +46,23 @@ class RunConfig:
     max_staleness: int = 0  # FLTP-DR: reuse a client's loss for up to this many rounds (0 = query all)
     record_scenes: int = 6  # validation scenes drawn in the run's Rerun recording (E/M/H in turn)
     resume: str = ""  # a previous run's output folder: continue after its last completed round
+    bind_node_keys: bool = False  # SuperNode auth: a client id is accepted only from the key it registered with
+    init: str = ""  # the initial global model: "" = random (seeded), a checkpoint path, or "builtin:<model>"
+    aggregation: str = "fedavg"  # "fedavg" (weights K_c) or "hajek" (K_c / π_c; docs/experiments.md)
+    mixture: str = ""  # training mixture "p_H,p_M,p_E" of the clients' data (paper Panel A); "" = all of it
+
+    def mixture_tuple(self) -> tuple[float, float, float] | None:
+        """`mixture` as (p_H, p_M, p_E), None when empty; ValueError naming the key when malformed."""
+        if not self.mixture.strip():
+            return None
+        try:
+            parts = tuple(float(x) for x in self.mixture.split(","))
+        except ValueError:
+            parts = ()
+        if len(parts) != 3 or any(x < 0 for x in parts) or abs(sum(parts) - 1.0) > 1e-6:
+            raise ValueError(f"run-config mixture must be three shares p_H,p_M,p_E >= 0 summing to 1, "
+                             f"got {self.mixture!r}")
+        return parts  # type: ignore[return-value]
 
     @classmethod
     def from_flower(cls, run_config: dict[str, Any]) -> RunConfig:

@@ -1,8 +1,9 @@
-"""Starting and ending local Flower processes from scripts and tests: a quiet environment, `--run-config`
+"""Starting and ending local Flower processes from scripts and tests: a quiet environment and log, `--run-config`
 text, and the processes that belong to one `FLWR_HOME` (found by their environment, ended by PID)."""
 
 from __future__ import annotations
 
+import logging
 import os
 import signal
 import time
@@ -12,7 +13,24 @@ QUIET_FLOWER_ENV = {
     "FLWR_TELEMETRY_ENABLED": "0",
     "FLWR_DISABLE_UPDATE_CHECK": "1",
     "FLWR_DISABLE_RUNTIME_DEPENDENCY_INSTALLATION": "1",  # else the SuperLink `uv sync`s torch per run
+    # Ray's future default (no CUDA_VISIBLE_DEVICES="" for actors without GPUs); silences its FutureWarning
+    "RAY_ACCEL_ENV_VAR_OVERRIDE_ON_ZERO": "0",
 }
+
+# Flower log lines that ask nothing of the user: the simulation ending its Ray actors.
+UNACTIONABLE_FLOWER_LOGS = ("Manually terminating ClientAppActor",)
+
+
+class _DropUnactionable(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not any(record.getMessage().startswith(text) for text in UNACTIONABLE_FLOWER_LOGS)
+
+
+def quiet_flower_logs() -> None:
+    """Drop UNACTIONABLE_FLOWER_LOGS from Flower's logger in this process (idempotent)."""
+    logger = logging.getLogger("flwr")
+    if not any(isinstance(f, _DropUnactionable) for f in logger.filters):
+        logger.addFilter(_DropUnactionable())
 
 
 def run_config_arg(run_config: dict[str, object]) -> str:

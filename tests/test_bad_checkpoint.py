@@ -85,3 +85,37 @@ def test_resume_refuses_a_corrupt_run_checkpoint_before_any_round(kind, tmp_path
     good.rename(run / "checkpoint.pt")
     checkpoint, problem = resume_checkpoint(run, config)
     assert problem is None and checkpoint["round"] == 2
+
+
+INIT_PROBLEM = {**PROBLEM, "wrong-kind": "not an fltp checkpoint", "wrong-model": "a hivt-128 checkpoint, but the "
+                "run's model is hivt-64"}
+
+
+@pytest.mark.parametrize("kind", sorted(INIT_PROBLEM))
+def test_init_refuses_a_bad_checkpoint_in_one_line(kind, good, tmp_path):
+    """The ServerApp's `init` check (before it writes or waits for anything) names the file and the problem."""
+    from fltp_flower.data.errors import DataError
+    from fltp_flower.pretrained import load_init
+
+    bad = _bad(kind, tmp_path, good)
+    with pytest.raises(DataError) as caught:
+        load_init(str(bad), "hivt-64")
+    message = str(caught.value)
+    assert "\n" not in message and str(bad) in message and INIT_PROBLEM[kind] in message, message
+
+
+def test_init_refuses_an_unknown_builtin():
+    from fltp_flower.data.errors import DataError
+    from fltp_flower.pretrained import load_init
+
+    with pytest.raises(DataError, match="builtin:hpnet: no such builtin checkpoint; builtin ones: builtin:hivt-64"):
+        load_init("builtin:hpnet", "hpnet")
+
+
+def test_init_of_another_model_is_refused():
+    """The shipped HiVT-64 for a run of HiVT-128."""
+    from fltp_flower.data.errors import DataError
+    from fltp_flower.pretrained import load_init
+
+    with pytest.raises(DataError, match="a hivt-64 checkpoint, but the run's model is hivt-128"):
+        load_init("builtin:hivt-64", "hivt-128")

@@ -53,3 +53,39 @@ def test_train_central_then_evaluate_report_the_same_validation_metrics(tmp_path
     for name in ("minADE", "minFDE", "minADE/E", "minADE/M", "minADE/H"):
         assert float(table[name][0]) == pytest.approx(last[name], abs=1e-4), name
     assert float(table["AU"][1]) == 1.0  # constant velocity: one mode, certain
+
+
+def test_train_central_without_a_manifest_validates_on_the_federated_runs_scenes(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """`fltp train-central` without --manifest scores exactly the scenes (ids and order) that the ServerApp's
+    `evaluation_set` scores in a federated run with the same data, seed and val-size, whatever its alpha."""
+    import fltp_flower.corpus as corpus_module
+    from fltp_flower import central
+    from fltp_flower.config import RunConfig
+    from fltp_flower.data.partition import validation_set
+    from fltp_flower.serverapp import run as server_run
+
+    monkeypatch.setenv("FLTP_DATA_HOME", str(tmp_path / "home"))
+    seen: dict[str, list[tuple[str, str]]] = {}
+
+    def recorder(name: str):
+        def validation_samples(corpus, family, ids, strata):  # the ids a run validates on, not featurized
+            seen[name] = list(zip(ids, strata))
+            return [], list(strata)
+        return validation_samples
+
+    monkeypatch.setattr(corpus_module, "validation_samples", recorder("central"))
+    monkeypatch.setattr(corpus_module, "samples", lambda *args, **kwargs: [])
+    monkeypatch.setattr(central, "train_central", lambda *args, **kwargs: {"minADE": 0.0})
+    trained = CliRunner().invoke(app, ["train-central", "--data", "synthetic:tiny", "--seed", "3",
+                                       "--val-size", "12", "--out", str(tmp_path / "central")])
+    assert trained.exit_code == 0, trained.output
+    for alpha, clients in ((0.5, 3), (0.0, 4)):
+        monkeypatch.setattr(server_run, "validation_samples", recorder(f"federated {alpha}"))
+        state = server_run.RunState.create(RunConfig(data="synthetic:tiny", seed=3, val_size=12, alpha=alpha),
+                                           num_clients=clients)
+        server_run.evaluation_set(state)
+        assert seen[f"federated {alpha}"] == seen["central"], alpha
+    assert len(seen["central"]) == 12 and [s for _, s in seen["central"]] == ["E"] * 4 + ["M"] * 4 + ["H"] * 4
+    old = validation_set(metadata(open_corpus("synthetic:tiny")), 12, 3)  # the draw train-central used before
+    assert sorted(old["seq_id"]) != sorted(i for i, _ in seen["central"])

@@ -1,5 +1,6 @@
 """Convergence curves: minADE / minFDE / MR / train loss against round, one line per config (strategy ...),
-the mean over seeds with a ± one-standard-deviation band where several seeds share a config."""
+the mean over seeds with a ± one-standard-deviation band where several seeds share a config, and constant
+velocity on the same validation scenes as a dashed line (the round-0 evaluation's `cv/<metric>`)."""
 
 from __future__ import annotations
 
@@ -28,6 +29,13 @@ def seed_summary(runs: Sequence[RunData], metrics: Sequence[str] = CURVE_METRICS
     return out
 
 
+def constant_velocity(runs: Sequence[RunData], metric: str) -> float | None:
+    """The mean over `runs` of their logged constant-velocity `metric` (None when no run logged it)."""
+    key = f"cv/{metric}"
+    values = [float(v) for r in runs if key in r.eval.columns for v in r.eval[key].dropna()]
+    return float(np.mean(values)) if values else None
+
+
 def curves_figure(runs: Sequence[RunData], metrics: Sequence[str] = CURVE_METRICS) -> Figure:
     """One panel per metric; each config's mean over seeds, shaded mean ± std."""
     summary = seed_summary(runs, metrics)
@@ -49,6 +57,9 @@ def curves_figure(runs: Sequence[RunData], metrics: Sequence[str] = CURVE_METRIC
                     alpha=0.2,
                     linewidth=0,
                 )
+        cv = constant_velocity(runs, metric)
+        if cv is not None:
+            ax.axhline(cv, color="0.35", linestyle="--", linewidth=1.2, label="constant velocity")
         ax.set(title=("train loss" if metric == "train_loss" else f"val {metric}"), xlabel="round")
         ax.grid(alpha=0.3)
     handles, labels = axes[0][0].get_legend_handles_labels()

@@ -21,6 +21,7 @@ from fltp_flower.recording.rerun_blueprint import (
     safe_name,
     selection_markdown,
 )
+from fltp_flower.recording.rerun_log import APPLICATION_ID
 from viz.load import load_run
 
 
@@ -48,7 +49,7 @@ def mcap_to_rrd(run: str | Path, out: str | Path, log_time: bool = False) -> Pat
     log = read_log(data.paths.mcap)
     out = Path(out)
     with atomic_path(out, suffix=".rrd") as tmp:
-        rec = rr.RecordingStream("fltp-flower", recording_id=f"{data.name}-mcap")
+        rec = rr.RecordingStream(APPLICATION_ID, recording_id=f"{data.name}-mcap")
         rec.set_log_time_enabled(log_time)
         rec.save(tmp, default_blueprint=_blueprint())
         rec.send_property("run", rr.AnyValues(strategy=data.strategy, seed=data.seed, name=data.name))

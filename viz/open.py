@@ -9,7 +9,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from fltp_flower.data.errors import DataError
+from fltp_flower.recording.mcap_log import read_run_log
 from viz.load import RRD_NAME, run_paths
 
 
@@ -21,17 +21,24 @@ def rerun_binary() -> str:
 
 
 def recording_for(run: str | Path) -> Path:
-    """A RUN's recording: the .rrd itself, the folder's recording.rrd, or one converted from its MCAP."""
+    """A RUN's recording: the .rrd itself, the folder's recording.rrd, or one converted from its MCAP.
+
+    The file is checked before any viewer starts or anything is written: DataError naming it when the .rrd is
+    missing, empty, not an .rrd, truncated or corrupt, or not an fltp recording (`check_recording`), or when
+    the round log is not readable (`read_run_log`)."""
+    from fltp_flower.recording.rerun_log import check_recording
+
     path = Path(run).expanduser()
     if path.suffix == ".rrd":
-        if not path.exists():
-            raise DataError(path, "no such .rrd file")
+        check_recording(path)
         return path
     if path.is_dir() and (path / RRD_NAME).exists():
+        check_recording(path / RRD_NAME)
         return path / RRD_NAME
     from viz.mcap2rrd import mcap_to_rrd
 
     paths = run_paths(path)
+    read_run_log(paths.mcap)  # refused here, before the temporary folder is made
     return mcap_to_rrd(paths.mcap, Path(tempfile.mkdtemp(prefix="fltp-viz-")) / f"{paths.folder.name}.rrd")
 
 

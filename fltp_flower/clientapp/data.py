@@ -48,7 +48,8 @@ def _raw_features(corpus: Corpus, seq_ids: list[str]) -> tuple[np.ndarray, str]:
 
 def load_client_data(node_config: dict[str, Any], cfg: RunConfig) -> ClientData:
     """The ClientData of this node (cached per process by node config and data settings)."""
-    key = (tuple(sorted(node_config.items())), cfg.data, cfg.manifest, cfg.alpha, cfg.seed, cfg.val_size, cfg.model)
+    key = (tuple(sorted(node_config.items())), cfg.data, cfg.manifest, cfg.alpha, cfg.seed, cfg.val_size, cfg.model,
+           cfg.mixture)
     if key in _LOADED:
         return _LOADED[key]
     family = model_family(cfg.model)
@@ -68,7 +69,8 @@ def load_client_data(node_config: dict[str, Any], cfg: RunConfig) -> ClientData:
             corpus = open_corpus(manifest.source.root)
         else:
             corpus = cached_corpus(cfg.data)
-            manifest = ensure_manifest(corpus, int(node_config["num-partitions"]), cfg.alpha, cfg.seed, cfg.val_size)
+            manifest = ensure_manifest(corpus, int(node_config["num-partitions"]), cfg.alpha, cfg.seed, cfg.val_size,
+                                       cfg.mixture_tuple())
         if cid not in manifest.clients:
             raise ValueError(f"partition {cid} is not in the manifest (clients 0..{manifest.num_clients - 1})")
         seq_ids = list(manifest.clients[cid])

@@ -7,6 +7,11 @@ Node-config keys (`flower-supernode --node-config '... fault="nan-weights" fault
   fault-rounds  comma-separated server rounds to inject in (default: every round)
   fault-phase   handler to inject into: "train" (default), "values", "describe", "complexity", "evaluate"
   fault-seconds sleep of the "slow" fault (default 30.0), after the real work, before the reply leaves
+
+Report faults (what a lying client sends; the server must refuse it, docs/threat-model.md): "huge-feature-max"
+(speed max 1e13 m/s), "nan-features", "inverted-features" (min and max swapped), "kappa-out-of-range"
+(κ̄_c = 1e9), "huge-loss" / "inf-loss" (every reported float value: loss, nll, au, κ̄_c -> 1e12 / +inf),
+"wrong-num-examples" (K_c x 1000), "claim-id=N" (the reply names client N).
 """
 
 from __future__ import annotations
@@ -18,12 +23,19 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from flwr.app import Array, ArrayRecord, Context, Message
+from flwr.app import Array, ArrayRecord, Context, Message, MetricRecord
 
 from fltp_flower import protocol as P
 
 FAULTS = ("raise", "nan-weights", "inf-weights", "nan-loss", "missing-keys", "extra-keys", "bad-shape",
-          "bad-dtype", "huge-update", "slow")
+          "bad-dtype", "huge-update", "slow", "huge-feature-max", "nan-features", "inverted-features",
+          "kappa-out-of-range", "huge-loss", "inf-loss", "wrong-num-examples", "claim-id")
+VALUE_FAULTS = {"nan-loss": float("nan"), "huge-loss": 1e12, "inf-loss": float("inf")}
+REPORT_FAULTS = ("huge-feature-max", "nan-features", "inverted-features", "kappa-out-of-range",
+                 "wrong-num-examples", "claim-id")
+HUGE_SPEED = 1e13  # m/s, the "huge-feature-max" speed maximum
+HUGE_KAPPA = 1e9
+WRONG_NUM_EXAMPLES_FACTOR = 1000
 PHASES = ("train", "values", "describe", "complexity", "evaluate")
 EXTRA_KEY = "injected.extra"
 HUGE_FACTOR = 1e3
@@ -57,12 +69,24 @@ def _csv(value: Any) -> list[str]:
     return [x.strip() for x in str(value).split(",") if x.strip()]
 
 
+def _name(fault: str) -> str:
+    """The fault's name without its argument ("claim-id=3" -> "claim-id")."""
+    return fault.split("=", 1)[0]
+
+
+def _known(fault: str) -> bool:
+    name, _, arg = fault.partition("=")
+    if name == "claim-id":
+        return arg.strip().lstrip("-").isdigit()
+    return name in FAULTS and not arg
+
+
 def fault_plan(node_config: Mapping[str, Any]) -> FaultPlan | None:
     """Parse the fault keys of a node config (None when there is no `fault`). Unknown values -> ValueError."""
     if "fault" not in node_config:
         return None
     faults = _csv(node_config["fault"])
-    unknown = [f for f in faults if f not in FAULTS]
+    unknown = [f for f in faults if not _known(f)]
     if not faults or unknown:
         raise ValueError(f"node config fault={node_config['fault']!r}: unknown fault(s) {unknown}; known: {FAULTS}")
     phase = str(node_config.get("fault-phase", "train"))
@@ -121,16 +145,36 @@ def corrupt_reply(reply: Message, fault: str) -> Message:
     if reply.has_error():
         return reply
     content = reply.content
-    if fault == "nan-loss":
-        metrics = content.metric_records.get("metrics")
+    metrics = content.metric_records.get("metrics")
+    if fault in VALUE_FAULTS or _name(fault) in REPORT_FAULTS:
         if metrics is not None:
-            for key in [k for k in metrics if k not in (P.CLIENT_ID, P.NUM_EXAMPLES)]:
-                if isinstance(metrics[key], float):
-                    metrics[key] = float("nan")
+            corrupt_metrics(metrics, fault)
     elif fault not in ("raise", "slow") and "arrays" in content.array_records:
         arrays = {k: v.numpy() for k, v in content.array_records["arrays"].items()}
         content["arrays"] = ArrayRecord({k: Array(v) for k, v in corrupt_arrays(arrays, fault).items()})
     return reply
+
+
+def corrupt_metrics(metrics: MetricRecord, fault: str) -> None:
+    """Apply a value or report fault to a reply's "metrics" record in place (keys absent from it are left)."""
+    if fault in VALUE_FAULTS:  # every float value; the id, K_c, duration and the feature lists stay
+        for key in [k for k in metrics if k not in (P.CLIENT_ID, P.NUM_EXAMPLES, P.DURATION)]:
+            if isinstance(metrics[key], float):
+                metrics[key] = VALUE_FAULTS[fault]
+    elif fault == "huge-feature-max" and P.FEATURE_MAX in metrics:
+        values = [float(x) for x in metrics[P.FEATURE_MAX]]  # type: ignore[union-attr]
+        values[1] = HUGE_SPEED  # [t, v, d, λ]: the speed maximum
+        metrics[P.FEATURE_MAX] = values
+    elif fault == "nan-features" and P.FEATURE_MIN in metrics:
+        metrics[P.FEATURE_MIN] = [float("nan")] * len(metrics[P.FEATURE_MIN])  # type: ignore[arg-type]
+    elif fault == "inverted-features" and P.FEATURE_MIN in metrics and P.FEATURE_MAX in metrics:
+        metrics[P.FEATURE_MIN], metrics[P.FEATURE_MAX] = metrics[P.FEATURE_MAX], metrics[P.FEATURE_MIN]
+    elif fault == "kappa-out-of-range" and P.KAPPA_MEAN in metrics:
+        metrics[P.KAPPA_MEAN] = HUGE_KAPPA
+    elif fault == "wrong-num-examples" and P.NUM_EXAMPLES in metrics:
+        metrics[P.NUM_EXAMPLES] = int(metrics[P.NUM_EXAMPLES]) * WRONG_NUM_EXAMPLES_FACTOR  # type: ignore[arg-type]
+    elif _name(fault) == "claim-id":
+        metrics[P.CLIENT_ID] = int(fault.partition("=")[2])
 
 
 def injectable(phase: str) -> Callable[[Handler], Handler]:

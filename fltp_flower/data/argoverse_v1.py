@@ -19,6 +19,7 @@ from scipy.spatial import cKDTree
 
 from fltp_flower.data.errors import DataError
 from fltp_flower.data.files import atomic_write_text
+from fltp_flower.data.plausibility import check_plausible_tracks
 from fltp_flower.data.scene import NO_LANE, NUM_STEPS, TURN_DIRECTIONS, LaneMap, Scene
 
 CSV_COLUMNS = ("TIMESTAMP", "TRACK_ID", "OBJECT_TYPE", "X", "Y", "CITY_NAME")
@@ -71,6 +72,8 @@ def _first_index(codes: np.ndarray, count: int) -> np.ndarray:
 def read_sequence_csv(path: str | Path, vector_map: VectorMap | Mapping[str, VectorMap] | None = None,
                       lane_margin: float = 100.0) -> Scene:
     """Read one Argoverse v1.1 forecasting CSV into a Scene (N tracks in order of first appearance, T=50).
+
+    Physically implausible tracks (`fltp_flower.data.plausibility`) are bad input.
 
     With `vector_map` (one city's map, or a city -> map mapping), `scene.lanes` holds the map lanes (map order)
     whose buffered centerline bbox overlaps the bbox of all valid positions expanded by `lane_margin` metres.
@@ -141,6 +144,7 @@ def read_sequence_csv(path: str | Path, vector_map: VectorMap | Mapping[str, Vec
         av_index=int(avs[0]),
         source=str(path),
     )
+    check_plausible_tracks(path, scene)
     if vector_map is None:
         return scene
     if isinstance(vector_map, Mapping):

@@ -28,6 +28,7 @@ import pandas as pd
 
 from fltp_flower.data.argoverse_v1 import VectorMap, lane_map_from_rows
 from fltp_flower.data.errors import DataError
+from fltp_flower.data.plausibility import check_plausible_tracks
 from fltp_flower.data.scene import NO_LANE, NUM_STEPS, LaneMap, Scene
 
 AV2_WINDOW = (30, 80)  # [first, stop) AV2 timesteps kept; timestep 49 (last observed) -> scene step 19
@@ -156,7 +157,8 @@ def read_av2_scenario(scenario_dir: str | Path, lane_margin: float | None = None
     """Read `scenario_<id>.parquet` + `log_map_archive_<id>.json` of one AV2 scenario folder into a Scene.
 
     `lane_margin=None` keeps every lane of the (already scenario-local) map archive; a number keeps the lanes
-    whose buffered bbox overlaps the bbox of all valid positions expanded by that many metres.
+    whose buffered bbox overlaps the bbox of all valid positions expanded by that many metres. Physically
+    implausible tracks in the window (`fltp_flower.data.plausibility`) are bad input.
     """
     folder = Path(scenario_dir)
     if not folder.is_dir():
@@ -204,6 +206,7 @@ def read_av2_scenario(scenario_dir: str | Path, lane_margin: float | None = None
         lanes=lanes,
         source=str(parquet),
     )
+    check_plausible_tracks(parquet, scene, first_timestep=AV2_WINDOW[0])
     if lane_margin is None:
         return scene
     rows = VectorMap(city=scene.city, lanes=lanes).lanes_near(xy[order], lane_margin)

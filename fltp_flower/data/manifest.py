@@ -238,6 +238,17 @@ def read_manifest(path: str | Path) -> Manifest:
     return manifest_from_dict(data, path)
 
 
+def run_validation(meta: pd.DataFrame, val_size: int, seed: int) -> dict[str, list[str]]:
+    """Stratum (E, M, H) -> sorted seq ids of the fixed mixed validation set of a run with this `seed`.
+
+    The one draw behind a manifest's validation (`build_manifest`) and `fltp train-central`/`fltp evaluate`
+    without a manifest, so the centralized rows are scored on exactly the federated runs' scenes. It depends
+    on the 'val' rows of `meta`, `val_size` and `seed` only (not on alpha, the clients or a mixture).
+    """
+    val = validation_set(meta, val_size, derive_seed(seed, _TAG_BUILD_VALIDATION))
+    return {s: sorted(val.loc[val["stratum"] == s, "seq_id"].tolist()) for s in STRATA}
+
+
 def build_manifest(
     meta: pd.DataFrame,
     num_clients: int,
@@ -252,14 +263,14 @@ def build_manifest(
     """Partition a metadata table (all splits) into a manifest.
 
     Steps: constants/edges from the 'train' rows; optional Mix(p_H, p_M, p_E) of the train rows; client
-    partition of what remains; mixed validation set from the 'val' rows. Sub-seeds derive from `seed`.
+    partition of what remains; mixed validation set from the 'val' rows (`run_validation`). Sub-seeds derive
+    from `seed`.
     """
     norm, edges = corpus_constants(meta)
     train = meta[meta["split"] == TRAIN_SPLIT]
     if mixture is not None:
         train = apply_mixture(train, *mixture, seed=derive_seed(seed, _TAG_BUILD_MIXTURE))
     clients = partition_clients(train, num_clients, alpha, derive_seed(seed, _TAG_BUILD_PARTITION), min_size)
-    val = validation_set(meta, val_size, derive_seed(seed, _TAG_BUILD_VALIDATION))
     return Manifest(
         source=source,
         seed=seed,
@@ -267,7 +278,7 @@ def build_manifest(
         num_clients=num_clients,
         clients=clients,
         client_city=client_cities(train, clients),
-        validation={s: sorted(val.loc[val["stratum"] == s, "seq_id"].tolist()) for s in STRATA},
+        validation=run_validation(meta, val_size, seed),
         norm=norm,
         rank_edges=edges,
         mixture=None if mixture is None else tuple(map(float, mixture)),

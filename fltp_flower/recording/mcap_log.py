@@ -55,7 +55,10 @@ SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
     "/fl/round/selection": (
         "fltp.Selection",
         _obj({"round": _INT, "strategy": {"type": "string"}, "selected": _IDS,
-              "rules": {"type": "array", "items": _obj({"id": _INT, "rule": {"type": "string"}})}}),
+              "rules": {"type": "array", "items": _obj({"id": _INT, "rule": {"type": "string"}})},
+              "inclusion": {"type": "array", "items": _obj({"id": _INT, "pi": _NUM})},
+              "inclusion_method": {"type": "string"}},
+             ["round", "strategy", "selected", "rules"]),
     ),
     "/fl/round/train": (
         "fltp.Train",

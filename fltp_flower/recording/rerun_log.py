@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 import rerun as rr
 
+from fltp_flower.data.errors import DataError
 from fltp_flower.recording.rerun_blueprint import (
     AGENT_COLOR,
     GT_COLOR,
@@ -52,7 +53,9 @@ from fltp_flower.recording.rerun_scenes import (
 )
 
 __all__ = [
+    "APPLICATION_ID",
     "RerunRecorder",
+    "check_recording",
     "compact_rrd",
     "open_run_recorder",
     "pick_scenes",
@@ -60,6 +63,9 @@ __all__ = [
     "scene_view_from_sample",
     "target_to_scene",
 ]
+
+APPLICATION_ID = "fltp-flower"  # of every recording written here (a run's recording.rrd, `fltp viz mcap2rrd`)
+RRD_MAGIC_PREFIX = b"RRF"  # an .rrd starts with a FourCC "RRF<encoding version>" ("RRF2" in rerun 0.41)
 
 
 class RerunRecorder:
@@ -71,7 +77,7 @@ class RerunRecorder:
         self,
         path: str | Path,
         scenes: Sequence[dict[str, Any]],
-        application_id: str = "fltp-flower",
+        application_id: str = APPLICATION_ID,
         *,
         recording_id: str,
         ellipse_steps: Sequence[int] = ELLIPSE_STEPS,
@@ -336,3 +342,47 @@ def record_round(
     if rules is not None:
         recorder.log_selection(server_round, rules)
     recorder.flush()
+
+
+def _unreadable(path: Path, exc: Exception) -> DataError:
+    lines = str(exc).replace(f"Failed to read RRD file at {path}: ", "").strip().splitlines()
+    return DataError(path, f"truncated or corrupt .rrd recording ({lines[0] if lines else type(exc).__name__})")
+
+
+def check_recording(path: str | Path) -> int:
+    """Read an fltp `.rrd` through (every chunk decoded) before a viewer gets it; returns its chunk count.
+
+    DataError naming the file when it is missing, empty, not an .rrd, truncated or corrupt (a frame cut off, a
+    CRC or codec failure), holds no recording (blueprint only), or is another application's recording. A killed
+    run's file (complete frames, no footer) passes, as the viewer shows it.
+    """
+    import warnings
+
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(path, "no such .rrd file" if not path.exists() else "not a file, cannot be an .rrd")
+    try:
+        with path.open("rb") as handle:
+            head = handle.read(len(RRD_MAGIC_PREFIX))
+    except OSError as exc:
+        raise DataError(path, f"cannot read the recording ({exc.strerror or exc})") from None
+    if not head:
+        raise DataError(path, "empty file, not a Rerun recording")
+    if head != RRD_MAGIC_PREFIX:
+        raise DataError(path, "not a Rerun .rrd recording (wrong magic bytes)")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # a footer-less file (a killed run's) is read with a "legacy" warning
+        try:
+            reader = rr.chunk.RrdReader(str(path))
+            recordings = reader.recordings()
+        except (RuntimeError, ValueError, OSError) as exc:
+            raise _unreadable(path, exc) from None
+        if not recordings:
+            raise DataError(path, "no recording in this .rrd (blueprint only)")
+        others = sorted({r.application_id for r in recordings} - {APPLICATION_ID})
+        if others:
+            raise DataError(path, f"not an {APPLICATION_ID} recording (application id {others[0]!r})")
+        try:
+            return sum(1 for r in recordings for _ in reader.stream(store=r).to_chunks())
+        except (RuntimeError, ValueError, OSError) as exc:
+            raise _unreadable(path, exc) from None

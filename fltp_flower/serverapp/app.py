@@ -2,7 +2,8 @@
 evaluates the global model on the fixed mixed validation set, and writes everything under one run folder.
 
 With `resume="<run folder>"` it continues that run after its last completed round (weights, round counter,
-the strategy's state and random generator), in the same folder."""
+the strategy's state and random generator), in the same folder. Otherwise the initial global model is random
+(seeded), or the checkpoint `init` names (`fltp_flower.pretrained`); resume takes precedence over init."""
 
 from __future__ import annotations
 
@@ -22,10 +23,15 @@ from fltp_flower.config import RunConfig, runs_home
 from fltp_flower.data.errors import DataError
 from fltp_flower.data.files import atomic_write_text
 from fltp_flower.data.manifest import read_manifest
-from fltp_flower.recording.mcap_log import RoundLog, copy_rounds
+from fltp_flower.pretrained import load_init
+from fltp_flower.recording.mcap_log import RoundLog, copy_rounds, read_log
 from fltp_flower.recording.rerun_log import open_run_recorder
-from fltp_flower.serverapp.run import RunState, build_selector, evaluation_set, load_checkpoint, save_round
-from fltp_flower.strategies.fltp import FLTPStrategy, TooFewClientsError
+from fltp_flower.serverapp.run import RunState, evaluation_set, load_checkpoint, save_round
+from fltp_flower.serverapp.summary import run_summary
+from fltp_flower.strategies.fltp import TooFewClientsError
+from fltp_flower.strategies.named import strategy_class
+from fltp_flower.strategies.reports import partition_sizes, simulated
+from fltp_flower.strategies.selectors.inclusion import supports_inclusion
 
 app = ServerApp()
 _RESUMABLE_DIFFERENCES = {"resume", "num-server-rounds", "output-dir"}
@@ -91,7 +97,13 @@ def main(grid: Grid, context: Context) -> None:
     """Run FLTP / FLTP-NLL / FLTP-AU / FLTP-DR (or a baseline) as the run config says."""
     run_config = dict(context.run_config)
     cfg = RunConfig.from_flower(run_config)
-    checkpoint = None
+    checkpoint, init = None, None
+    if cfg.init and not cfg.resume:  # checked before anything is written or waited for
+        try:
+            init = load_init(cfg.init, cfg.model)
+        except DataError as exc:
+            print(f"[fltp] cannot start from init: {exc}", flush=True)
+            return
     if cfg.resume:
         out = Path(cfg.resume).expanduser()
         checkpoint, problem = resume_checkpoint(out, run_config)
@@ -112,11 +124,23 @@ def main(grid: Grid, context: Context) -> None:
     state.recorder = open_run_recorder(out, *val, count=cfg.record_scenes, seed=cfg.seed, recording_id=out.name)
     torch.manual_seed(cfg.seed)  # the initial global model is a function of the seed
     model = state.family.build(dropout=cfg.dropout)
+    if init is not None:
+        model.load_state_dict(init)
     arrays = ArrayRecord(model.state_dict())
     with _open_log(out, cfg, context.run_id, -1 if checkpoint is None else checkpoint["round"]) as round_log:
-        strategy = FLTPStrategy(build_selector(cfg, num_clients), seed=cfg.seed, round_log=round_log,
-                                query_timeout=cfg.round_timeout, max_update_norm=cfg.max_update_norm,
-                                train_config={}, min_clients=1)
+        try:
+            strategy = strategy_class(cfg.strategy).from_run_config(
+                cfg, num_clients, round_log=round_log, query_timeout=cfg.round_timeout,
+                max_update_norm=cfg.max_update_norm, bind_node_keys=cfg.bind_node_keys,
+                partition_sizes=partition_sizes(state.manifest.clients) if cfg.manifest or simulated(grid) else None,
+                aggregation=cfg.aggregation)
+            if cfg.aggregation == "hajek" and not supports_inclusion(strategy.selector, num_clients):
+                raise ValueError(f"aggregation 'hajek' needs inclusion probabilities, which {cfg.strategy} with "
+                                 f"a candidate pool smaller than C does not have (docs/experiments.md)")
+        except ValueError as exc:
+            print(f"[fltp] cannot start: {exc}", flush=True)
+            state.recorder.close()
+            return
         if checkpoint is None:
             versions = {"fltp-flower": __version__, "torch": torch.__version__, "python": sys.version.split()[0]}
             round_log.log("/fl/run", {"config": run_config, "versions": versions, "seed": cfg.seed})
@@ -136,6 +160,6 @@ def main(grid: Grid, context: Context) -> None:
         finally:
             state.recorder.close()
     save_atomic(result.arrays.to_torch_state_dict(), out / "final_model.pt")
-    print(f"[fltp] finished {cfg.num_server_rounds} rounds; round log {out / 'rounds.mcap'}, recording "
-          f"{out / 'recording.rrd'} (`fltp viz open {out}`), final model {out / 'final_model.pt'}, best model "
-          f"{out / 'best_model.pt'}", flush=True)
+    print(f"[fltp] finished {cfg.num_server_rounds} rounds; round log rounds.mcap, recording recording.rrd, "
+          f"final_model.pt and best_model.pt are in {out}", flush=True)
+    print(run_summary(read_log(out / "rounds.mcap"), out), flush=True)

@@ -15,6 +15,7 @@ from fltp_flower.config import RunConfig
 from fltp_flower.corpus import Corpus, ensure_manifest, open_corpus, validation_samples
 from fltp_flower.data.errors import DataError
 from fltp_flower.data.manifest import Manifest, read_manifest
+from fltp_flower.evaluation import constant_velocity_metrics
 from fltp_flower.models.registry import ModelFamily, model_family
 from fltp_flower.recording.mcap_log import RoundLog
 from fltp_flower.recording.rerun_log import RerunRecorder, record_round
@@ -63,18 +64,31 @@ class RunState:
             corpus = open_corpus(manifest.source.root)
         else:
             corpus = open_corpus(cfg.data, progress=True)
-            manifest = ensure_manifest(corpus, num_clients, cfg.alpha, cfg.seed, cfg.val_size)
+            manifest = ensure_manifest(corpus, num_clients, cfg.alpha, cfg.seed, cfg.val_size, cfg.mixture_tuple())
         return cls(cfg, corpus, manifest, model_family(cfg.model))
 
 
-def evaluation_set(state: RunState) -> tuple[list[dict], list[str]]:
-    """The fixed mixed validation samples and their strata (E/M/H), in a fixed order."""
+def evaluation_set(state: RunState, family: ModelFamily | None = None) -> tuple[list[dict], list[str]]:
+    """The fixed mixed validation samples (of `family`, default the run's) and their strata (E/M/H), in a
+    fixed order."""
     ids, strata = [], []
     for stratum in ("E", "M", "H"):
         for seq_id in state.manifest.validation.get(stratum, []):
             ids.append(seq_id)
             strata.append(stratum)
-    return validation_samples(state.corpus, state.family, ids, strata)
+    return validation_samples(state.corpus, family or state.family, ids, strata)
+
+
+CV_METRICS = ("minADE", "minFDE", "MR")  # what the round-0 evaluation records of constant velocity
+
+
+def constant_velocity(state: RunState, val: tuple[list[dict], list[str]]) -> dict[str, float]:
+    """`cv/<metric>` and `cv/<metric>/<stratum>` of the constant-velocity baseline on the run's validation
+    scenes (for an HPNet run, the same scenes featurised for HiVT, whose fields it reads)."""
+    if not state.family.name.startswith("hivt"):
+        val = evaluation_set(state, model_family("hivt-64"))
+    metrics = constant_velocity_metrics(*val)
+    return {f"cv/{k}": v for k, v in metrics.items() if k.partition("/")[0] in CV_METRICS}
 
 
 def save_round(server_round: int, arrays: ArrayRecord, strategy: Any, state: RunState,
@@ -87,11 +101,14 @@ def save_round(server_round: int, arrays: ArrayRecord, strategy: Any, state: Run
         model = state.family.build(dropout=0.0)
         model.load_state_dict(arrays.to_torch_state_dict())
         metrics = evaluate(state.family, model, val[0], cfg.batch_size, val[1])
-        round_log.log("/fl/round/eval", {"round": server_round, "metrics": metrics})
+        cv = constant_velocity(state, val) if server_round == 0 else {}  # the baseline, once per run
+        round_log.log("/fl/round/eval", {"round": server_round, "metrics": {**metrics, **cv}})
         record_round(state.recorder, state.family, model, val[0], server_round, metrics=metrics,
                      rules=getattr(strategy, "last_rules", None) if server_round > 0 else None)
-        print(f"[fltp] round {server_round}: " + " ".join(
-            f"{k}={metrics[k]:.3f}" for k in ("minADE", "minFDE", "MR", "NLL")), flush=True)
+        line = " ".join(f"{k}={metrics[k]:.3f}" for k in ("minADE", "minFDE", "MR", "NLL"))
+        if cv:
+            line += " (constant velocity: " + " ".join(f"{k}={cv['cv/' + k]:.3f}" for k in CV_METRICS) + ")"
+        print(f"[fltp] round {server_round}: {line}", flush=True)
         if server_round > 0 and metrics["minFDE"] < state.best_minfde:
             state.best_minfde = metrics["minFDE"]
             save_atomic({"model": model.state_dict(), "model_name": cfg.model, "round": server_round},

@@ -34,9 +34,10 @@ def validate_update(update: Arrays, reference: Arrays, max_norm: float = 0.0) ->
     return None
 
 
-def fedavg(updates: Sequence[Arrays], num_examples: Sequence[int], reference: Arrays) -> dict[str, np.ndarray]:
+def fedavg(updates: Sequence[Arrays], num_examples: Sequence[float], reference: Arrays) -> dict[str, np.ndarray]:
     """w = Σ_c (K_c / K̃) w_c over the given (already validated) updates; non-float arrays (integer buffers)
-    are taken from `reference`, never averaged. Float arrays keep the reference dtype."""
+    are taken from `reference`, never averaged. Float arrays keep the reference dtype. `num_examples` may be
+    any positive weights (Hájek: K_c / π_c)."""
     if not updates or len(updates) != len(num_examples):
         raise ValueError("fedavg needs one example count per update and at least one update")
     total = float(sum(num_examples))

@@ -19,9 +19,12 @@ from flwr.serverapp.strategy import FedAvg, Result
 from fltp_flower import protocol as P
 from fltp_flower.data.complexity import NormConstants
 from fltp_flower.recording.mcap_log import RoundLog
+from fltp_flower.strategies import reports as R
 from fltp_flower.strategies.aggregate import fedavg, validate_update
 from fltp_flower.strategies.selectors import KAPPA, LOSS, NUM_EXAMPLES, BaseSelector
+from fltp_flower.strategies.selectors.inclusion import hajek_weights, inclusion
 
+AGGREGATIONS = ("fedavg", "hajek")
 RoundHook = Callable[[int, ArrayRecord, "FLTPStrategy"], None]
 
 
@@ -40,6 +43,7 @@ class ClientInfo:
     feature_min: list[float]
     feature_max: list[float]
     kappa_mean: float = float("nan")
+    public_key: str = ""  # sha256 of the SuperNode public key it registered from ("" when the grid shows none)
 
 
 class FLTPStrategy(FedAvg):
@@ -56,9 +60,21 @@ class FLTPStrategy(FedAvg):
         max_update_norm: float = 0.0,
         min_clients: int = 1,
         wait_for_nodes_s: float = 60.0,
+        partition_sizes: Mapping[int, int] | None = None,
+        bind_node_keys: bool = False,
+        aggregation: str = "fedavg",
     ) -> None:
-        super().__init__(fraction_train=1.0, fraction_evaluate=0.0, min_available_nodes=1, min_train_nodes=1,
+        """`partition_sizes` (client id -> scenes of its manifest partition) when the server knows the
+        federation is that manifest: describe then refuses other ids and a K_c above the size.
+        `bind_node_keys` (deployment with SuperNode authentication): a client id, once registered from a
+        SuperNode public key, is accepted only from that key (docs/threat-model.md).
+        `aggregation`: "fedavg" (weights K_c) or "hajek" (weights K_c / π_c, π_c the probability that the
+        round's rule selects c; recorded in the round log; docs/experiments.md)."""
+        if aggregation not in AGGREGATIONS:
+            raise ValueError(f"aggregation must be one of {AGGREGATIONS}, got {aggregation!r}")
+        super().__init__(fraction_train=1.0, fraction_evaluate=1.0, min_available_nodes=1, min_train_nodes=1,
                          min_evaluate_nodes=0)
+        self.fraction_evaluate = 0.0  # no federated evaluation (set here: FedAvg warns about 0.0 in __init__)
         self.selector = selector
         self.seed = int(seed)
         self.rng = np.random.default_rng(seed)
@@ -68,6 +84,10 @@ class FLTPStrategy(FedAvg):
         self.max_update_norm = max_update_norm
         self.min_clients = min_clients
         self.wait_for_nodes_s = wait_for_nodes_s
+        self.partition_sizes = None if partition_sizes is None else {int(c): int(n) for c, n in
+                                                                     partition_sizes.items()}
+        self.bind_node_keys = bind_node_keys
+        self.aggregation = aggregation
         self.clients: dict[int, ClientInfo] = {}
         self.norm: NormConstants | None = None
         self.start_round = 1  # > 1 when resuming
@@ -79,7 +99,8 @@ class FLTPStrategy(FedAvg):
         timeout: float | None, check_id: bool = True,
     ) -> tuple[dict[int, RecordDict], dict[int, str]]:
         """Send `content` to each client's node; replies by client id, and a reason per client that failed
-        (an error reply, no reply, or — with `check_id` — a reply that names another client)."""
+        (an error reply, no reply, or — with `check_id` — a reply without a valid client id or naming
+        another client)."""
         ids = sorted(client_nodes)
         messages = [Message(content, dst_node_id=client_nodes[c], message_type=message_type) for c in ids]
         replies = list(grid.send_and_receive(messages, timeout=timeout)) if messages else []
@@ -93,11 +114,15 @@ class FLTPStrategy(FedAvg):
             if reply.has_error():
                 failed[cid] = f"error {reply.error.code}: {reply.error.reason}"
                 continue
-            metrics = reply.content.metric_records.get("metrics")
-            reported = None if metrics is None else metrics.get(P.CLIENT_ID)
-            if check_id and reported is not None and int(reported) != cid:
-                failed[cid] = f"reply names client {reported}, expected {cid}"
-                continue
+            if check_id:
+                try:
+                    reported = R.reply_client_id(reply.content.metric_records.get("metrics"))
+                except R.ReportError as exc:
+                    failed[cid] = str(exc)
+                    continue
+                if reported != cid:
+                    failed[cid] = f"reply names client {reported}, expected {cid}"
+                    continue
             ok[cid] = reply.content
         for cid in ids:
             if cid not in ok and cid not in failed:
@@ -130,29 +155,28 @@ class FLTPStrategy(FedAvg):
         known_nodes = {info.node_id: cid for cid, info in self.clients.items()}
         new_nodes = [n for n in nodes if n not in known_nodes]
         if new_nodes:
-            self._describe(grid, new_nodes, server_round)
+            self._describe(grid, new_nodes, server_round, online_nodes=nodes)
         online = {info.client_id for info in self.clients.values() if info.node_id in set(nodes)}
         return sorted(online)
 
-    def _describe(self, grid: Grid, node_ids: list[int], server_round: int) -> None:
+    def _describe(self, grid: Grid, node_ids: list[int], server_round: int,
+                  online_nodes: Iterable[int] | None = None) -> None:
         content = RecordDict({"config": ConfigRecord({P.SERVER_ROUND: server_round})})
         # Clients are unknown yet: address them by node id (negative placeholders as "client ids").
         placeholder = {-(i + 1): n for i, n in enumerate(node_ids)}
         ok, failed = self._ask(grid, placeholder, P.DESCRIBE, content, check_id=False, timeout=self.query_timeout)
-        fresh: list[int] = []
+        described: dict[int, R.Description] = {}  # by node id
         for pid, rec in ok.items():
-            m = rec["metrics"]
-            cid = int(m[P.CLIENT_ID])
-            city = str(rec.config_records["config"][P.CITY]) if "config" in rec.config_records else ""
-            old = self.clients.get(cid)
-            if old is not None:  # a client that came back on a new node: keep its static values
-                old.node_id = placeholder[pid]
-                continue
-            self.clients[cid] = ClientInfo(cid, placeholder[pid], int(m[P.NUM_EXAMPLES]), city,
-                                           list(m[P.FEATURE_MIN]), list(m[P.FEATURE_MAX]))
-            fresh.append(cid)
+            try:
+                described[placeholder[pid]] = R.describe_reply(
+                    rec.metric_records.get("metrics") or {}, rec.config_records.get("config"), self.partition_sizes)
+            except R.ReportError as exc:
+                failed[pid] = str(exc)
         # not yet known by client id: these failures are recorded under the Flower node id
-        self._record_failures(server_round, "describe", {placeholder[p]: r for p, r in failed.items()})
+        online = set(grid.get_node_ids() if online_nodes is None else online_nodes)
+        fresh, refused = self._bind(grid, described, online)
+        self._record_failures(server_round, "describe", {**{placeholder[p]: r for p, r in failed.items()},
+                                                         **refused})
         if not fresh:
             return
         if self.norm is None:
@@ -165,7 +189,12 @@ class FLTPStrategy(FedAvg):
         ok, failed = self._ask(grid, {c: self.clients[c].node_id for c in fresh}, P.COMPLEXITY,
                                RecordDict({"config": cfg}), timeout=self.query_timeout)
         for cid, rec in ok.items():
-            self.clients[cid].kappa_mean = float(rec["metrics"][P.KAPPA_MEAN])
+            info = self.clients[cid]
+            try:
+                info.kappa_mean = R.kappa_mean(R.metric(rec["metrics"], P.KAPPA_MEAN), self.norm,
+                                               info.feature_min, info.feature_max)
+            except R.ReportError as exc:
+                failed[cid] = str(exc)
         self._record_failures(server_round, "complexity", failed)
         for cid in failed:
             self.clients.pop(cid, None)
@@ -174,6 +203,46 @@ class FLTPStrategy(FedAvg):
              "city": self.clients[c].city} for c in sorted(fresh) if c in self.clients]})
         log(INFO, "registered clients %s (norm constants fmin=%s fmax=%s)", sorted(c for c in fresh if c in
             self.clients), self.norm.fmin.round(3).tolist(), self.norm.fmax.round(3).tolist())
+
+    def _bind(self, grid: Grid, described: Mapping[int, R.Description], online: set[int]
+              ) -> tuple[list[int], dict[int, str]]:
+        """Bind each described node to the client id it claims: (new client ids, node id -> why refused). A
+        claim is refused while another online node holds the id, when several new nodes claim it at once,
+        with `bind_node_keys` when the id was registered from another SuperNode key, and when a returning
+        client's K_c differs from the one it registered with. A new client gets a `ClientInfo`."""
+        if not described:
+            return [], {}
+        keys = {int(n.node_id): R.key_fingerprint(bytes(n.public_key)) for n in grid.get_nodes()
+                if int(n.node_id) in described}
+        claims: dict[int, list[int]] = {}
+        for node in sorted(described):
+            claims.setdefault(described[node].client_id, []).append(node)
+        fresh: list[int] = []
+        refused: dict[int, str] = {}
+        for cid, nodes in sorted(claims.items()):
+            if len(nodes) > 1:
+                for node in nodes:
+                    refused[node] = f"claims client id {cid}, as do nodes {[n for n in nodes if n != node]} " \
+                                    "at the same time"
+                continue
+            node, d, key = nodes[0], described[nodes[0]], keys.get(nodes[0], "")
+            old = self.clients.get(cid)
+            if old is None:
+                self.clients[cid] = ClientInfo(cid, node, d.num_examples, d.city, d.feature_min, d.feature_max,
+                                               public_key=key)
+                fresh.append(cid)
+            elif old.node_id in online:
+                refused[node] = f"claims client id {cid}, held by online node {old.node_id}"
+            elif self.bind_node_keys and old.public_key and key != old.public_key:
+                refused[node] = (f"claims client id {cid}, bound to another SuperNode key "
+                                 f"(sha256 {old.public_key[:16]}…, this node's {key[:16] or 'none'}…)")
+            elif d.num_examples != old.num_examples:
+                refused[node] = (f"claims client id {cid} with num-examples {d.num_examples}, registered with "
+                                 f"{old.num_examples}")
+            else:  # a client that came back on a new node (the old one offline): keep its static values
+                log(INFO, "client %d moved from node %d to node %d", cid, old.node_id, node)
+                old.node_id, old.public_key = node, key or old.public_key
+        return fresh, refused
 
     # ------------------------------------------------------------------- rounds
     def static_values(self) -> dict[str, dict[int, float]]:
@@ -194,16 +263,26 @@ class FLTPStrategy(FedAvg):
                 {P.KEYS: ",".join(query.keys), P.SERVER_ROUND: server_round})})
             nodes = {c: self.clients[c].node_id for c in query.clients}
             ok, failed = self._ask(grid, nodes, P.VALUES, content, self.query_timeout)
-            for cid, rec in ok.items():
-                for key in query.keys:
-                    values.setdefault(key, {})[cid] = float(rec["metrics"][key])
+            for cid, rec in sorted(ok.items()):
+                try:
+                    got = R.values_reply(rec["metrics"], query.keys, self.clients[cid].num_examples)
+                except R.ReportError as exc:
+                    failed[cid] = str(exc)
+                    continue
+                for key, value in got.items():
+                    values.setdefault(key, {})[cid] = value
             self._record_failures(server_round, "query", failed)
         selection = self.selector.select(available, values, server_round, self.rng)
-        self._record_decision(server_round, available, query.clients if query else (), values, selection)
-        return self._train(grid, server_round, arrays, list(selection.clients))
+        pi, how = None, ""
+        if self.aggregation == "hajek":  # replayed with a generator of its own: self.rng is not touched
+            pi, how = inclusion(self.selector, selection, available, values, server_round,
+                                seed=self.seed * 1_000_003 + server_round)
+        self._record_decision(server_round, available, query.clients if query else (), values, selection, pi, how)
+        return self._train(grid, server_round, arrays, list(selection.clients), pi)
 
     def _record_decision(self, server_round: int, available: list[int], queried: Iterable[int],
-                         values: Mapping[str, Mapping[int, float]], selection: Any) -> None:
+                         values: Mapping[str, Mapping[int, float]], selection: Any,
+                         pi: Mapping[int, float] | None = None, how: str = "") -> None:
         rows = []
         for cid in sorted(set(available) | set(queried)):
             row: dict[str, Any] = {"id": cid}
@@ -213,30 +292,36 @@ class FLTPStrategy(FedAvg):
             rows.append(row)
         self._record("/fl/round/candidates", {"round": server_round, "pool": sorted(available),
                                               "queried": sorted(queried), "values": rows})
-        self._record("/fl/round/selection", {"round": server_round, "strategy": self.selector.name,
-                                             "selected": list(selection.clients),
-                                             "rules": [{"id": c, "rule": selection.rule[c]} for c in selection.clients]})
+        decision: dict[str, Any] = {"round": server_round, "strategy": self.selector.name,
+                                    "selected": list(selection.clients),
+                                    "rules": [{"id": c, "rule": selection.rule[c]} for c in selection.clients]}
+        if pi is not None:
+            decision["inclusion"] = [{"id": c, "pi": float(pi[c])} for c in selection.clients]
+            decision["inclusion_method"] = how
+        self._record("/fl/round/selection", decision)
         self.last_rules = dict(selection.rule)
         log(INFO, "round %d: selected %s", server_round,
             ", ".join(f"{c} ({selection.rule[c]})" for c in selection.clients))
 
-    def _train(self, grid: Grid, server_round: int, arrays: ArrayRecord, selected: list[int]) -> ArrayRecord:
+    def _train(self, grid: Grid, server_round: int, arrays: ArrayRecord, selected: list[int],
+               pi: Mapping[int, float] | None = None) -> ArrayRecord:
+        """Train `selected`, validate their updates, aggregate: weights K_c, or K_c / π_c with `pi` (Hájek)."""
         cfg = ConfigRecord({**self.train_config, P.SERVER_ROUND: server_round, P.SEED: self.seed})
         content = RecordDict({"arrays": arrays, "config": cfg})
         nodes = {c: self.clients[c].node_id for c in selected}
         ok, failed = self._ask(grid, nodes, P.TRAIN, content, self.query_timeout)
         reference = {k: v.numpy() for k, v in arrays.items()}
-        updates, counts, results = [], [], []
+        updates, counts, results, trained = [], [], [], []
         for cid, rec in sorted(ok.items()):
-            reason, update = _check_train_reply(rec, reference, self.max_update_norm)
+            reason, update, (loss, count, duration) = _check_train_reply(
+                rec, reference, self.max_update_norm, self.clients[cid].num_examples)
             if reason is not None:
                 failed[cid] = reason
                 continue
-            m = rec["metrics"]
             updates.append(update)
-            counts.append(int(m[P.NUM_EXAMPLES]))
-            results.append({"id": cid, "loss": float(m[P.LOSS]), "num_examples": int(m[P.NUM_EXAMPLES]),
-                            "duration_s": float(m[P.DURATION])})
+            counts.append(count)
+            trained.append(cid)
+            results.append({"id": cid, "loss": loss, "num_examples": count, "duration_s": duration})
         self._record("/fl/round/train", {"round": server_round, "clients": results})
         self._record_failures(server_round, "train", failed)
         self.selector.observe(server_round, {LOSS: {r["id"]: r["loss"] for r in results},
@@ -244,7 +329,8 @@ class FLTPStrategy(FedAvg):
         if not updates:
             log(WARNING, "round %d: no usable update; the global model is kept", server_round)
             return arrays
-        return ArrayRecord({k: Array(v) for k, v in fedavg(updates, counts, reference).items()})
+        weights = counts if pi is None else hajek_weights(counts, [pi[c] for c in trained])
+        return ArrayRecord({k: Array(v) for k, v in fedavg(updates, weights, reference).items()})
 
     # --------------------------------------------------------------- the loop
     def start(  # type: ignore[override]
@@ -282,18 +368,16 @@ class FLTPStrategy(FedAvg):
 
 
 def _check_train_reply(
-    rec: RecordDict, reference: Mapping[str, np.ndarray], max_norm: float
-) -> tuple[str | None, dict[str, np.ndarray]]:
-    """(reason to reject, update arrays) for one train reply."""
+    rec: RecordDict, reference: Mapping[str, np.ndarray], max_norm: float, num_examples: int | None = None
+) -> tuple[str | None, dict[str, np.ndarray], tuple[float, int, float]]:
+    """(reason to reject, update arrays, (loss, K_c, duration)) for one train reply; K_c must be
+    `num_examples`, the value the client registered with, when given."""
+    none = (float("nan"), 0, 0.0)
     if "arrays" not in rec.array_records or "metrics" not in rec.metric_records:
-        return "reply lacks 'arrays' or 'metrics'", {}
-    m = rec["metrics"]
-    for key in (P.LOSS, P.NUM_EXAMPLES, P.DURATION):
-        if key not in m:
-            return f"metrics lack {key!r}", {}
-    if not np.isfinite(float(m[P.LOSS])):
-        return f"non-finite training loss {m[P.LOSS]}", {}
-    if int(m[P.NUM_EXAMPLES]) <= 0:
-        return f"num-examples is {m[P.NUM_EXAMPLES]}", {}
+        return "reply lacks 'arrays' or 'metrics'", {}, none
+    try:
+        scalars = R.train_metrics(rec["metrics"], num_examples)
+    except R.ReportError as exc:
+        return str(exc), {}, none
     update = {k: v.numpy() for k, v in rec["arrays"].items()}
-    return validate_update(update, reference, max_norm), update
+    return validate_update(update, reference, max_norm), update, scalars

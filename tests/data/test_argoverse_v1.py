@@ -110,7 +110,8 @@ def test_write_then_read_real_csvs_is_identical(argoverse_csvs: list[Path], tmp_
 def test_written_rows_are_sorted_by_timestamp_then_track_order(tmp_path: Path, scene_factory) -> None:
     valid = np.ones((3, NUM_STEPS), bool)
     valid[2, :5] = False
-    positions = np.random.default_rng(0).normal(size=(3, NUM_STEPS, 2)) * 100
+    rng = np.random.default_rng(0)  # random walks (~1.4 m per 0.1 s step) from random starts
+    positions = rng.normal(size=(3, 1, 2)) * 100 + np.cumsum(rng.normal(size=(3, NUM_STEPS, 2)), axis=1)
     scene = scene_factory(positions, valid)
     out = tmp_path / "s.csv"
     out.write_text("stale content")

@@ -5,14 +5,18 @@ from __future__ import annotations
 import json
 import re
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 
 from fltp_flower.data.argoverse_v1 import read_sequence_csv, read_vector_map_xml
 from fltp_flower.data.argoverse_v2 import read_av2_map_json, read_av2_scenario
 from fltp_flower.data.errors import DataError
+from fltp_flower.data.plausibility import MAX_ABS_COORDINATE, MAX_SPEED, check_plausible_tracks
+from fltp_flower.data.scene import NUM_STEPS
 
 MAP_NAME = "pruned_argoverse_PIT_10314_vector_map.xml"
 GOOD_WAY = """<way lane_id="{lane}">
@@ -67,6 +71,12 @@ CSV_CASES = {
     "unknown_type": (lambda r: [x[:2] + ["CAR"] + x[3:] if x[1] == "o1" else x for x in r], None,
                      r"unknown OBJECT_TYPE.*CAR"),
     "empty_track_id": (lambda r: _edit(r, 1, 4, ""), None, r"TRACK_ID is empty at data row 5"),
+    # row 7 is track "ag" at step 3 (x = 6.0 m; it moves 2 m per 0.1 s, from x = 4.0 m at step 2)
+    "far_coordinate": (lambda r: _edit(r, 3, 7, "2000000.0"), None,
+                       r"track ag: coordinate \(2000000\.0, 5\.0\) at TIMESTAMP 100\.3 is beyond \+-1e\+06 m"),
+    "teleport": (lambda r: _edit(r, 3, 7, "204.0"), None,
+                 (r"track ag: moves 200\.00 m in 0\.1000 s from TIMESTAMP 100\.2 to TIMESTAMP 100\.3 "
+                  r"\(2000 m/s, limit 150 m/s\); 1 such track")),
 }
 
 
@@ -81,6 +91,39 @@ def test_bad_csv(case: str, tmp_path: Path, small_rows, write_csv) -> None:
 def test_the_unmutated_small_csv_is_valid(tmp_path: Path, small_rows, write_csv) -> None:
     scene = read_sequence_csv(write_csv(tmp_path / "ok.csv", small_rows))
     assert scene.track_ids.tolist() == ["av", "ag", "o1"] and scene.valid.sum(axis=1).tolist() == [50, 50, 5]
+
+
+def test_speed_is_judged_over_the_actual_time_between_observations(tmp_path: Path, small_rows, write_csv) -> None:
+    """200 m between two observations 2 s apart (100 m/s, a tracker gap) passes; the same 200 m in 0.1 s does not."""
+    rows = [r for r in small_rows if r[1] != "o1" or r[0] == "101.000000"]  # o1 at (-3, 5) on step 10 only
+    gap = rows + [["103.000000", "o1", "OTHERS", "197.0", "5.0", "PIT"]]  # step 30
+    scene = read_sequence_csv(write_csv(tmp_path / "gap.csv", gap))
+    assert np.flatnonzero(scene.valid[2]).tolist() == [10, 30] and scene.positions[2, 30, 0] == 197.0
+    jump = rows + [["101.100000", "o1", "OTHERS", "197.0", "5.0", "PIT"]]  # step 11
+    _expect(write_csv(tmp_path / "jump.csv", jump), r"track o1: moves 200\.00 m in 0\.1000 s", read_sequence_csv)
+
+
+def test_timestamps_must_increase(scene_factory) -> None:
+    scene = scene_factory(np.zeros((2, NUM_STEPS, 2)), np.ones((2, NUM_STEPS), bool))
+    stamps = scene.timestamps.copy()
+    stamps[5] = stamps[4]  # dt = 0: no speed can be computed
+    with pytest.raises(DataError, match=r"hand\.csv: timestamps not strictly increasing: TIMESTAMP 1000\.4"):
+        check_plausible_tracks("hand.csv", replace(scene, timestamps=stamps))
+    check_plausible_tracks("hand.csv", scene)
+
+
+def test_real_samples_are_well_inside_the_bounds(argoverse_csvs: list[Path], av2_scenario_dir: Path) -> None:
+    """The bounds keep a margin over the real data (v1.1 tracker jumps reach 92.9 m/s apparent)."""
+    fastest, farthest = 0.0, 0.0
+    for scene in [read_sequence_csv(p) for p in argoverse_csvs] + [read_av2_scenario(av2_scenario_dir)]:
+        for n in range(scene.num_agents):
+            steps = np.flatnonzero(scene.valid[n])
+            xy = scene.positions[n, steps]
+            farthest = max(farthest, float(np.abs(xy).max()))
+            if steps.size > 1:
+                speed = np.hypot(*np.diff(xy, axis=0).T) / np.diff(scene.timestamps[steps])
+                fastest = max(fastest, float(speed.max()))
+    assert 90.0 < fastest < MAX_SPEED / 1.5 and farthest < MAX_ABS_COORDINATE / 100
 
 
 def test_empty_and_missing_csv(tmp_path: Path) -> None:
@@ -153,6 +196,17 @@ def test_bad_av2_scenario(av2_scenario_dir: Path, tmp_path: Path) -> None:
     parquet, archive = _copy_scenario(av2_scenario_dir, tmp_path / "not_parquet")
     parquet.write_text("not parquet")
     _expect(tmp_path / "not_parquet", r"not a readable parquet", read_av2_scenario)
+
+    parquet, archive = _copy_scenario(av2_scenario_dir, tmp_path / "far")
+    frame.assign(position_x=frame["position_x"].mask(frame["track_id"].eq("AV") & frame["timestep"].eq(40),
+                                                     2e6)).to_parquet(parquet)
+    _expect(tmp_path / "far", r"track AV: coordinate \(2000000\.0, .*\) at timestep 40 is beyond", read_av2_scenario)
+
+    parquet, archive = _copy_scenario(av2_scenario_dir, tmp_path / "teleport")
+    at = frame["track_id"].eq("AV") & frame["timestep"].eq(60)
+    frame.assign(position_y=frame["position_y"].mask(at, frame["position_y"] + 200.0)).to_parquet(parquet)
+    _expect(tmp_path / "teleport", r"track AV: moves 2\d\d\.\d\d m in 0\.1000 s from timestep 59 to timestep 60",
+            read_av2_scenario)
 
     parquet, archive = _copy_scenario(av2_scenario_dir, tmp_path / "no_map")
     archive.unlink()

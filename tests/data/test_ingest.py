@@ -47,6 +47,21 @@ def test_strict_raises_with_the_failures_and_lenient_does_not(mixed_files: list[
     ingest(mixed_files[:1], read_sequence_csv).raise_if_strict(True)  # no failure: no raise
 
 
+def test_implausible_tracks_are_skipped_and_reported(tmp_path: Path, small_rows, write_csv) -> None:
+    far = [r[:3] + ["2000000.0"] + r[4:] if r[1] == "o1" and r[0] == "101.200000" else r for r in small_rows]
+    jump = [r[:3] + ["204.0"] + r[4:] if r[1] == "ag" and r[0] == "100.300000" else r for r in small_rows]
+    files = [write_csv(tmp_path / "1.csv", small_rows), write_csv(tmp_path / "2.csv", far),
+             write_csv(tmp_path / "3.csv", jump)]
+    report = ingest(files, read_sequence_csv)
+    assert [s.seq_id for s in report.scenes] == ["1"]
+    problems = dict(report.failures)
+    assert problems[str(files[1])].startswith("track o1: coordinate (2000000.0, 6.0)")
+    assert problems[str(files[2])].startswith("track ag: moves 200.00 m in 0.1000 s")
+    summary = report.summary()
+    assert summary.splitlines()[0] == "read 1 of 3 file(s); 2 failed"
+    assert f"{files[1]}: track o1: coordinate" in summary and f"{files[2]}: track ag: moves" in summary
+
+
 def test_summary_truncates_long_failure_lists() -> None:
     report = IngestReport(failures=[(f"f{i}.csv", "bad") for i in range(25)])
     lines = report.summary().splitlines()

@@ -13,9 +13,13 @@ from fltp_flower import protocol as P
 from fltp_flower.clientapp.faults import (
     EXTRA_KEY,
     HUGE_FACTOR,
+    HUGE_KAPPA,
+    HUGE_SPEED,
+    WRONG_NUM_EXAMPLES_FACTOR,
     FaultPlan,
     InjectedFault,
     corrupt_arrays,
+    corrupt_metrics,
     fault_plan,
     injectable,
 )
@@ -99,3 +103,38 @@ def test_injectable_applies_the_planned_fault_only_in_its_round() -> None:
     assert EXTRA_KEY in _call(cfg, 3).content["arrays"]
     clean = _call(cfg, 4).content
     assert set(clean["arrays"]) == set(REF) and clean["metrics"][P.LOSS] == 1.25
+
+
+def _metrics(**changes: object) -> MetricRecord:
+    return MetricRecord({P.CLIENT_ID: 3, P.NUM_EXAMPLES: 5, P.FEATURE_MIN: [0.0, 1.0, 10.0, 4.0],
+                         P.FEATURE_MAX: [2.0, 15.0, 100.0, 60.0], P.KAPPA_MEAN: 4.5, P.LOSS: 1.25, "nll": 3.0,
+                         P.DURATION: 0.5, **changes})
+
+
+def test_report_faults_parse_and_claim_id_needs_a_number() -> None:
+    assert fault_plan({"fault": "claim-id=7", "fault-phase": "describe"}).at("describe", 0) == "claim-id=7"
+    plan = fault_plan({"fault": "huge-loss,wrong-num-examples", "fault-rounds": "1,2", "fault-phase": "values"})
+    assert [plan.at("values", r) for r in (1, 2)] == ["huge-loss", "wrong-num-examples"]
+    for bad in ("claim-id", "claim-id=x", "huge-loss=3"):
+        with pytest.raises(ValueError):
+            fault_plan({"fault": bad})
+
+
+def test_each_report_fault_changes_what_it_says() -> None:
+    def apply(fault: str) -> MetricRecord:
+        metrics = _metrics()
+        corrupt_metrics(metrics, fault)
+        return metrics
+
+    assert apply("huge-feature-max")[P.FEATURE_MAX] == [2.0, HUGE_SPEED, 100.0, 60.0]
+    assert all(math.isnan(x) for x in apply("nan-features")[P.FEATURE_MIN])
+    inverted = apply("inverted-features")
+    assert inverted[P.FEATURE_MIN] == [2.0, 15.0, 100.0, 60.0] and inverted[P.FEATURE_MAX][1] == 1.0
+    assert apply("kappa-out-of-range")[P.KAPPA_MEAN] == HUGE_KAPPA
+    assert apply("wrong-num-examples")[P.NUM_EXAMPLES] == 5 * WRONG_NUM_EXAMPLES_FACTOR
+    assert apply("claim-id=9")[P.CLIENT_ID] == 9
+    for fault, value in (("huge-loss", 1e12), ("inf-loss", math.inf)):
+        metrics = apply(fault)
+        assert metrics[P.LOSS] == metrics["nll"] == metrics[P.KAPPA_MEAN] == value
+        assert (metrics[P.CLIENT_ID], metrics[P.NUM_EXAMPLES], metrics[P.DURATION]) == (3, 5, 0.5)
+        assert metrics[P.FEATURE_MAX] == [2.0, 15.0, 100.0, 60.0]

@@ -10,6 +10,7 @@ from typing import Any
 
 from flwr.app import Context, Error, Message, RecordDict
 from flwr.clientapp import ClientApp
+from flwr.proto.node_pb2 import NodeInfo  # pylint: disable=E0611
 from flwr.serverapp import Grid
 from flwr.supercore.task_identity import TaskIdentity
 
@@ -33,16 +34,19 @@ def wire_bytes(content: RecordDict) -> int:
 
 
 class InProcessGrid(Grid):
-    """`get_node_ids()` = the nodes not in `offline`; `sent`/`replies` keep every message for inspection."""
+    """`get_node_ids()` = the nodes not in `offline`; `sent`/`replies` keep every message for inspection.
+    `public_keys` (node id -> bytes) is what `get_nodes()` shows as each node's SuperNode key (none by default)."""
 
     def __init__(self, app: ClientApp, node_configs: Mapping[int, dict[str, Any]],
-                 run_config: Mapping[str, Any], run_id: int = 7) -> None:
+                 run_config: Mapping[str, Any], run_id: int = 7,
+                 public_keys: Mapping[int, bytes] | None = None) -> None:
         self.app = app
         self.run_id = run_id
         set_task_identity(run_id, 1)  # the server side makes Messages too (node 1 = the SuperLink)
         self.contexts = {n: Context(run_id=run_id, node_id=n, node_config=dict(cfg), state=RecordDict(),
                                     run_config=dict(run_config)) for n, cfg in node_configs.items()}
         self.offline: set[int] = set()
+        self.public_keys = dict(public_keys or {})
         self.sent: list[Message] = []
         self.replies: list[Message] = []
         self._pending: dict[str, Message] = {}
@@ -60,6 +64,9 @@ class InProcessGrid(Grid):
 
     def get_node_ids(self) -> Iterable[int]:
         return [n for n in self.contexts if n not in self.offline]
+
+    def get_nodes(self) -> Iterable[NodeInfo]:
+        return [NodeInfo(node_id=n, public_key=self.public_keys.get(n, b"")) for n in self.get_node_ids()]
 
     def push_messages(self, messages: Iterable[Message]) -> Iterable[str]:
         ids = []

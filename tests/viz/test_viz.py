@@ -56,6 +56,24 @@ def test_curves_show_the_mean_over_seeds_per_strategy(runs: list[Path], tmp_path
     _check_png(out)
 
 
+def test_curves_draw_constant_velocity_from_the_round_zero_evaluation(tmp_path: Path) -> None:
+    """`cv/<metric>` of a run's round-0 evaluation is a dashed line, the mean over runs; none without it."""
+    from fltp_flower.recording.mcap_log import RoundLog
+
+    runs = []
+    for seed, cv in ((0, 4.0), (1, 5.0)):
+        with RoundLog(tmp_path / f"run{seed}" / "rounds.mcap") as log:
+            log.log("/fl/run", {"config": {"strategy": "fltp-dr", "seed": seed}, "versions": {}, "seed": seed})
+            log.log("/fl/round/eval", {"round": 0, "metrics": {"minADE": 9.0, "minFDE": 18.0, "MR": 1.0,
+                                                               "cv/minADE": cv, "cv/minFDE": 2 * cv}})
+            log.log("/fl/round/eval", {"round": 1, "metrics": {"minADE": 3.0, "minFDE": 6.0, "MR": 0.5}})
+        runs.append(load_run(tmp_path / f"run{seed}"))
+    fig = curves_figure(runs, ["minADE", "minFDE", "MR"])
+    cv_lines = [[line for line in ax.get_lines() if line.get_label() == "constant velocity"] for ax in fig.axes]
+    assert [len(lines) for lines in cv_lines] == [1, 1, 0]  # no cv/MR logged here
+    assert list(cv_lines[0][0].get_ydata()) == [4.5, 4.5] and list(cv_lines[1][0].get_ydata()) == [9.0, 9.0]
+
+
 def test_table_values_equal_the_mcap_values(runs: list[Path], tmp_path: Path) -> None:
     table = results_table([load_run(r) for r in runs], [1, 4], ["minADE", "MR"]).set_index("method")
     for strategy in STRATEGIES:

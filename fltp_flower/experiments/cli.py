@@ -1,0 +1,82 @@
+"""`fltp experiment list | run STUDY | report STUDY` (--size small|paper, --seeds 0,1,2, --root DIR)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from fltp_flower.experiments.runner import REPO
+
+experiment_app = typer.Typer(help="The paper's studies: grids of `flwr run` configs, seeds, paired statistics.",
+                             no_args_is_help=True)
+DEFAULT_ROOT = REPO / "experiments"
+SEEDS_OPTION = typer.Option(None, help="e.g. 0,1,2")
+ROOT_HELP = "where the round logs live (<root>/<study>/<size>/<cell>/seed<k>-<key>.mcap)"
+ROOT_OPTION = typer.Option(DEFAULT_ROOT, help=ROOT_HELP)
+
+
+def _seeds(text: str | None) -> list[int] | None:
+    if not text:
+        return None
+    try:
+        return [int(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        raise typer.BadParameter(f"--seeds takes comma-separated integers, got {text!r}") from None
+
+
+def _study(name: str, size: str):
+    from fltp_flower.experiments.studies import get_study
+
+    try:
+        study = get_study(name)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from None
+    if size not in study.sizes:
+        raise typer.BadParameter(f"study {name!r} has sizes {list(study.sizes)}, not {size!r}")
+    return study
+
+
+@experiment_app.command("list")
+def list_cmd(size: str = "small") -> None:
+    """The studies, their cells at `size`, and how many runs each needs."""
+    from fltp_flower.experiments.studies import STUDIES
+
+    for study in STUDIES.values():
+        if size not in study.sizes:
+            continue
+        cells = study.cells(size)
+        seeds = study.seeds.get(size, (0,))
+        typer.echo(f"{study.name}: {len(cells)} cells x {len(seeds)} seeds - {study.description}")
+        for cell in cells:
+            typer.echo(f"    {cell.name}  (C={cell.clients}, R={cell.config['num-server-rounds']})")
+
+
+@experiment_app.command("run")
+def run_cmd(study: str, size: str = "small", seeds: str | None = SEEDS_OPTION,
+            root: Path = ROOT_OPTION, report: bool = True) -> None:
+    """Run the study's missing cells x seeds (finished ones, by config hash, are skipped), then its report."""
+    from fltp_flower.experiments.results import write_report
+    from fltp_flower.experiments.runner import run_study
+
+    s = _study(study, size)
+    try:
+        run_study(s, size, _seeds(seeds), root, echo=lambda m: typer.echo(m))
+    except RuntimeError as exc:
+        typer.echo(f"[experiment] stopped: {exc}", err=True)
+        raise typer.Exit(1) from None
+    if report:
+        typer.echo(f"[experiment] report: {write_report(s, size, _seeds(seeds), root)}")
+
+
+@experiment_app.command("report")
+def report_cmd(study: str, size: str = "small", seeds: str | None = SEEDS_OPTION,
+               root: Path = ROOT_OPTION) -> None:
+    """results.csv, results.md and figures, rebuilt from the committed round logs (no training)."""
+    from fltp_flower.experiments.results import write_report
+
+    try:
+        typer.echo(str(write_report(_study(study, size), size, _seeds(seeds), root)))
+    except FileNotFoundError as exc:
+        typer.echo(str(exc), err=True)
+        raise typer.Exit(2) from None

@@ -1,0 +1,144 @@
+"""A study's round logs -> `results.csv`, paired statistics, `results.md` and figures (through `viz`).
+
+Statistics: per cell, the mean ± sd (ddof = 1) over seeds of the final round's metrics; per cell against the
+study's reference cell, the paired difference (same seed = same partition and initial model) with a 95 %
+paired-t interval. A difference is "distinguishable" when that interval excludes 0 (needs ≥ 2 seeds).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from scipy import stats
+
+from fltp_flower.data.files import atomic_write_text
+from fltp_flower.experiments.runner import Job, jobs
+from fltp_flower.experiments.studies import Study
+
+METRICS = ("minADE", "minFDE", "MR")
+CV_PREFIX = "cv/"
+
+
+def collect(todo: list[Job]) -> pd.DataFrame:
+    """One row per cell × seed × evaluated round: cell, seed, round, every eval metric; constant velocity
+    (`cv/*`, from the round-0 evaluation) repeated on every row of its run. Missing logs are skipped."""
+    from viz.load import load_run
+
+    rows = []
+    for job in todo:
+        if not job.log.exists():
+            continue
+        run = load_run(job.log)
+        ev = run.eval
+        cv_cols = [c for c in ev.columns if c.startswith(CV_PREFIX)]
+        cv = ev[cv_cols].dropna(how="all").iloc[0] if cv_cols and not ev[cv_cols].dropna(how="all").empty else {}
+        for rec in ev.drop(columns=cv_cols).to_dict("records"):
+            rows.append({"cell": job.cell.name, "seed": job.seed, **rec, **dict(cv)})
+    return pd.DataFrame(rows)
+
+
+def final_rows(results: pd.DataFrame) -> pd.DataFrame:
+    """Each run's last evaluated round."""
+    if results.empty:
+        return results
+    last = results.groupby(["cell", "seed"])["round"].transform("max")
+    return results[results["round"] == last].reset_index(drop=True)
+
+
+def paired_interval(diff: np.ndarray, level: float = 0.95) -> tuple[float, float, float]:
+    """(mean, low, high) of paired differences with a t interval; low = high = nan for fewer than 2 pairs."""
+    n = diff.shape[0]
+    mean = float(diff.mean()) if n else float("nan")
+    if n < 2:
+        return mean, float("nan"), float("nan")
+    half = float(stats.t.ppf(0.5 + level / 2, n - 1) * diff.std(ddof=1) / math.sqrt(n))
+    return mean, mean - half, mean + half
+
+
+def summary_table(final: pd.DataFrame, reference_of: Callable[[str], str], order: list[str]) -> pd.DataFrame:
+    """Per cell: seeds, mean ± sd of METRICS, CV's minADE/minFDE, how many seeds beat CV on both, and the
+    paired difference (minADE, minFDE) to its reference cell `reference_of(cell)` with its interval."""
+    out = []
+    for cell in order:
+        reference = reference_of(cell)
+        ref = final[final["cell"] == reference].set_index("seed")
+        g = final[final["cell"] == cell].set_index("seed")
+        if g.empty:
+            continue
+        row: dict[str, object] = {"cell": cell, "seeds": len(g)}
+        for m in METRICS:
+            sd = g[m].std(ddof=1) if len(g) > 1 else float("nan")
+            row[m] = f"{g[m].mean():.3f} ± {sd:.3f}" if len(g) > 1 else f"{g[m].mean():.3f}"
+        for m in ("minADE", "minFDE"):
+            if f"{CV_PREFIX}{m}" in g:
+                row[f"CV {m}"] = f"{g[f'{CV_PREFIX}{m}'].mean():.3f}"
+        if "cv/minADE" in g and "cv/minFDE" in g:
+            beats = (g["minADE"] < g["cv/minADE"]) & (g["minFDE"] < g["cv/minFDE"])
+            row["beats CV"] = f"{int(beats.sum())}/{len(g)}"
+        if cell != reference and not ref.empty:
+            seeds = sorted(set(g.index) & set(ref.index))
+            for m in ("minADE", "minFDE"):
+                mean, lo, hi = paired_interval(g.loc[seeds, m].to_numpy() - ref.loc[seeds, m].to_numpy())
+                verdict = "" if math.isnan(lo) else (" *" if lo > 0 or hi < 0 else "")
+                row["reference"] = reference
+                row[f"Δ{m}"] = (f"{mean:+.3f} [{lo:+.3f}, {hi:+.3f}]{verdict}" if not math.isnan(lo)
+                                               else f"{mean:+.3f} (1 seed)")
+        out.append(row)
+    return pd.DataFrame(out)
+
+
+def _markdown(df: pd.DataFrame) -> str:
+    cols = list(df.columns)
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    lines += ["| " + " | ".join(str(v) if not (isinstance(v, float) and math.isnan(v)) else "" for v in r) + " |"
+              for r in df.itertuples(index=False)]
+    return "\n".join(lines)
+
+
+def write_report(study: Study, size: str, seeds: list[int] | None, root: Path) -> Path:
+    """results.csv, results.md and figures (curves.png, selection-<cell>.png) in `<root>/<study>/<size>/`,
+    rebuilt from the round logs alone. Returns the results.md path."""
+    from viz._style import save_figure
+    from viz.curves import curves_figure
+    from viz.load import load_run
+
+    todo = jobs(study, size, seeds, root)
+    folder = root / study.name / size
+    results = collect(todo)
+    if results.empty:
+        raise FileNotFoundError(f"{folder}: no finished round logs of study {study.name!r} at size {size!r}")
+    atomic_write_text(folder / "results.csv", results.to_csv(index=False))
+    order = [c.name for c in study.cells(size)]
+    table = summary_table(final_rows(results), lambda c: study.reference_of(c, order), order)
+    runs = [load_run(j.log) for j in todo if j.log.exists()]
+    save_figure(curves_figure(runs), folder / "curves.png")
+    figures = ["curves.png"]
+    if any(not r.selection.empty for r in runs):
+        from viz.selection import selection_figure
+
+        first = {}
+        for job, run in zip([j for j in todo if j.log.exists()], runs):
+            first.setdefault(job.cell.name, run)
+        for cell, run in first.items():
+            if run.selection.empty:
+                continue
+            name = f"selection-{cell.replace('/', '-')}.png"
+            save_figure(selection_figure(run), folder / name)
+            figures.append(name)
+    done = results.groupby(["cell", "seed"]).ngroups
+    text = "\n".join([
+        f"# Study `{study.name}` — size `{size}`", "", study.description, "",
+        (f"{done} of {len(todo)} runs finished (cells × seeds). Final round; mean ± sd over seeds; Δ = paired "
+         f"difference to the reference cell (`{study.reference}` of the same group; same seed: same partition "
+         "and initial model) with a 95 % paired-t interval, `*` where it excludes 0. CV = constant velocity on "
+         "the same validation scenes."), "",
+        _markdown(table), "", "Figures: " + ", ".join(f"[{f}]({f})" for f in figures), "",
+        f"Rebuilt by `fltp experiment report {study.name} --size {size}` from the round logs in this folder.", "",
+    ])
+    path = folder / "results.md"
+    atomic_write_text(path, text)
+    return path

@@ -1,0 +1,150 @@
+"""Run a study's cells × seeds through `flwr run` (local SuperLink, simulation engine), one at a time.
+
+Each finished run's round log is kept as `<root>/<study>/<size>/<cell>/seed<k>-<key>.mcap` (MCAP only, no
+weights; `key` hashes the full run config), written atomically when the run has ended with its last
+evaluation. A cell whose log is there is skipped, so a study resumes where it stopped — on this machine or
+on a fresh clone with the committed logs. Everything else (weights, recordings) stays in a scratch folder.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+from fltp_flower.data.errors import DataError
+from fltp_flower.data.files import atomic_write
+from fltp_flower.experiments.studies import Cell, Study
+from fltp_flower.flower_processes import QUIET_FLOWER_ENV, run_config_arg, stop_processes_with_home
+from fltp_flower.recording.mcap_log import read_run_log
+
+REPO = Path(__file__).resolve().parents[2]
+LOCAL_SUPERLINK_PORT = 39091  # where `flwr run` starts its local SuperLink
+_ROUND = re.compile(r"\[ROUND (\d+)/(\d+)\]")
+
+
+@dataclass(frozen=True)
+class Job:
+    """One (cell, seed) of a study and where its log goes."""
+
+    cell: Cell
+    seed: int
+    log: Path
+
+    def command(self, app: Path = REPO) -> list[str]:
+        """The plain `flwr run` command of this job (printed, so that it can be run by hand)."""
+        return [str(Path(sys.executable).parent / "flwr"), "run", str(app), "--stream",
+                "--run-config", run_config_arg(self.cell.run_config(self.seed)),
+                "--federation-config", f"num-supernodes={self.cell.clients} client-resources-num-cpus=1"]
+
+
+def jobs(study: Study, size: str, seeds: list[int] | None, root: Path) -> list[Job]:
+    """Every (cell, seed) of the study at `size`, in run order (seed-major, so a partial study has whole
+    seeds of every method)."""
+    chosen = list(seeds) if seeds else list(study.seeds.get(size, (0,)))
+    folder = root / study.name / size
+    return [Job(cell, s, folder / cell.name / f"seed{s}-{cell.key(s)}.mcap") for s in chosen for cell in study.cells(size)]
+
+
+def is_finished(log: Path, rounds: int) -> bool:
+    """The log is readable and holds the evaluation of round `rounds` (a torn or partial log is not)."""
+    if not log.exists():
+        return False
+    try:
+        topics = read_run_log(log)
+    except DataError:
+        return False
+    if topics.get("__torn__"):
+        return False
+    return any(int(m.get("round", -1)) == rounds for m in topics.get("/fl/round/eval", []))
+
+
+def run_job(job: Job, flwr_home: Path, runs: Path, progress: Callable[[str], None], timeout_s: float,
+            base_env: Mapping[str, str] | None = None) -> None:
+    """Run one job under `flwr_home` (its local SuperLink writes run folders into `runs`); copy the round log
+    to `job.log` and delete the run folder (weights). RuntimeError naming the job when the run fails."""
+    env = {**(os.environ if base_env is None else base_env), **QUIET_FLOWER_ENV, "FLWR_HOME": str(flwr_home), "FLTP_RUNS_HOME": str(runs),
+           "OMP_NUM_THREADS": "1"}
+    rounds = int(job.cell.config["num-server-rounds"])
+    before = set(runs.glob("*")) if runs.exists() else set()
+    started = time.monotonic()
+    tail: list[str] = []
+    proc = subprocess.Popen(job.command(), env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    assert proc.stdout is not None
+    for line in proc.stdout:
+        tail = (tail + [line.rstrip()])[-30:]
+        hit = _ROUND.search(line)
+        if hit:
+            progress(f"round {hit.group(1)}/{hit.group(2)} ({time.monotonic() - started:.0f} s)")
+    proc.wait()
+    new = sorted(set(runs.glob("*")) - before) if runs.exists() else []
+    # `flwr run --stream` may return before the ServerApp has written its last outputs: wait for them
+    while new and not (new[-1] / "final_model.pt").exists() and time.monotonic() - started < timeout_s:
+        time.sleep(1.0)
+    log = new[-1] / "rounds.mcap" if new else None
+    if proc.returncode != 0 or log is None or not is_finished(log, rounds):
+        raise RuntimeError(f"{job.cell.name} seed {job.seed}: the run failed (exit {proc.returncode}, run folder "
+                           f"{new[-1] if new else 'none'}); last output:\n" + "\n".join(tail))
+    data = log.read_bytes()
+    job.log.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write(job.log, lambda f: f.write(data))
+    shutil.rmtree(new[-1], ignore_errors=True)
+
+
+def run_study(study: Study, size: str, seeds: list[int] | None, root: Path,
+              echo: Callable[[str], None] = print, timeout_s: float = 6 * 3600,
+              flwr_home: Path | None = None, runs: Path | None = None,
+              base_env: Mapping[str, str] | None = None) -> list[Job]:
+    """Run the jobs whose logs are missing (or torn); returns every job of the study. Without `flwr_home`
+    the study gets a Flower home of its own, and the local SuperLink it starts is stopped at the end (by
+    PID); with one (and its SuperLink's `runs` folder) that SuperLink is used and left running."""
+    todo = jobs(study, size, seeds, root)
+    left = [j for j in todo if not is_finished(j.log, int(j.cell.config["num-server-rounds"]))]
+    echo(f"[experiment] {study.name} ({size}): {len(todo)} runs, {len(todo) - len(left)} already done")
+    if not left:
+        return todo
+    own = flwr_home is None
+    scratch = Path(tempfile.mkdtemp(prefix="fltp-exp-")) if own else None
+    home = scratch / "flwr-home" if scratch else flwr_home
+    runs_dir = scratch / "runs" if scratch else (runs or Path(tempfile.mkdtemp(prefix="fltp-exp-runs-")))
+    if own and _port_open(LOCAL_SUPERLINK_PORT):
+        raise RuntimeError(f"a local SuperLink already listens on 127.0.0.1:{LOCAL_SUPERLINK_PORT} (another run, "
+                           "or `make run` left it: `make stop` ends it); the study needs its own")
+    durations: list[float] = []
+    try:
+        for i, job in enumerate(left, 1):
+            eta = "" if not durations else f", ETA {sum(durations) / len(durations) * (len(left) - i + 1) / 60:.0f} min"
+            echo(f"[experiment] run {i}/{len(left)}: {job.cell.name} seed {job.seed}{eta}\n  "
+                 + " ".join(_quote(a) for a in job.command()))
+            started = time.monotonic()
+            run_job(job, home, runs_dir, lambda msg, j=job: echo(f"  {j.cell.name} seed {j.seed}: {msg}"),
+                    timeout_s, base_env)
+            durations.append(time.monotonic() - started)
+            echo(f"[experiment] done in {durations[-1]:.0f} s -> {job.log}")
+    finally:
+        if own:
+            stop_processes_with_home(home)
+            shutil.rmtree(scratch, ignore_errors=True)
+    return todo
+
+
+def _port_open(port: int) -> bool:
+    with socket.socket() as s:
+        return s.connect_ex(("127.0.0.1", port)) == 0
+
+
+def _quote(arg: str) -> str:
+    return arg if re.fullmatch(r"[\w./:=-]+", arg) else "'" + arg.replace("'", "'\\''") + "'"
+
+
+def remove_study(study: Study, size: str, root: Path) -> None:
+    """Delete a study's logs at `size` (to re-run it from scratch)."""
+    shutil.rmtree(root / study.name / size, ignore_errors=True)

@@ -1,0 +1,160 @@
+"""The paper's studies (SPEC §8) as grids of run configs, at two sizes.
+
+A study is a list of cells; a cell is a plain `flwr run .` run config (plus the federation's number of
+SuperNodes), run once per seed. `small` is made for a 2-core CPU machine, `paper` has the paper's settings
+(C = 100, E = 4, B = 32, R = 250). Every cell of a study shares the seed's partition and initial model, so
+methods compare paired, seed by seed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+SIZES = ("small", "paper")
+
+# The shared part of every cell, per size (run-config keys as in pyproject's [tool.flwr.app.config]).
+BASE: dict[str, dict[str, Any]] = {
+    "small": {"data": "synthetic:medium", "model": "hivt-64", "num-server-rounds": 20, "f1": 0.3, "f2": 1.0,
+              "local-epochs": 2, "batch-size": 32, "lr": 0.003, "alpha": 0.5, "val-size": 60,
+              "eval-interval": 2, "record-scenes": 0},
+    "paper": {"data": "synthetic:large", "model": "hivt-64", "num-server-rounds": 250, "f1": 0.1, "f2": 1.0,
+              "local-epochs": 4, "batch-size": 32, "lr": 0.0005, "alpha": 0.5, "val-size": 600,
+              "eval-interval": 10, "record-scenes": 6},
+}
+CLIENTS = {"small": 10, "paper": 100}
+SMOKE = {"data": "synthetic:tiny", "model": "hivt-64", "num-server-rounds": 2, "f1": 0.5, "local-epochs": 1,
+         "batch-size": 16, "lr": 0.003, "alpha": 0.5, "val-size": 12, "eval-interval": 1, "record-scenes": 0}
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One configuration of a study: `config` overrides the size's base run config; `clients` = C."""
+
+    name: str
+    config: dict[str, Any]
+    clients: int
+
+    def run_config(self, seed: int) -> dict[str, Any]:
+        return {**self.config, "seed": seed}
+
+    def key(self, seed: int) -> str:
+        """8 hex digits of the sha1 of the cell's full run config and C: a finished log is reused only for
+        exactly this config."""
+        text = json.dumps({"config": self.run_config(seed), "clients": self.clients}, sort_keys=True)
+        return hashlib.sha1(text.encode()).hexdigest()[:8]
+
+
+@dataclass(frozen=True)
+class Study:
+    """`grid(size)` -> (cell name, overrides) pairs. Paired differences are taken to the `reference` cell
+    of the same group: for cell "<method>/<group>" the cell "<reference>/<group>" when there is one, else
+    "<reference>"."""
+
+    name: str
+    description: str
+    grid: Callable[[str], list[tuple[str, dict[str, Any]]]]
+    reference: str
+    sizes: tuple[str, ...] = SIZES
+    seeds: dict[str, tuple[int, ...]] = field(default_factory=lambda: {"small": (0, 1, 2), "paper": (0, 1, 2)})
+
+    def reference_of(self, cell: str, names: list[str]) -> str:
+        """The cell `cell` is compared with (see the class docstring)."""
+        group = cell.split("/", 1)[1] if "/" in cell else ""
+        candidate = f"{self.reference}/{group}" if group else self.reference
+        return candidate if candidate in names else self.reference
+
+    def cells(self, size: str) -> list[Cell]:
+        if size == "smoke":
+            base, clients = SMOKE, 4
+        elif size in BASE:
+            base, clients = BASE[size], CLIENTS[size]
+        else:
+            raise ValueError(f"unknown size {size!r}; choose from {SIZES}")
+        out = []
+        for name, overrides in self.grid(size):
+            config = {**base, **overrides}
+            out.append(Cell(name, config, int(config.pop("clients", clients))))
+        return out
+
+
+def _selection(size: str) -> list[tuple[str, dict[str, Any]]]:
+    alphas = (0.1, 1.0) if size == "small" else (0.1, 0.5, 1.0)
+    nu = 1 if size == "small" else 15
+    f1 = 0.3
+    methods = [("random", {"strategy": "fltp"}), ("high-loss", {"strategy": "high-loss"}),
+               ("fltp-nll", {"strategy": "fltp-nll", "f2": 0.6}),
+               ("high-rank-random", {"strategy": "high-rank-random", "nu": nu}),
+               ("fltp-dr", {"strategy": "fltp-dr", "nu": nu})]
+    return [(f"{m}/alpha{a:g}", {**cfg, "alpha": a, "f1": f1}) for a in alphas for m, cfg in methods]
+
+
+def _uncertainty(size: str) -> list[tuple[str, dict[str, Any]]]:
+    out = [("fltp", {"strategy": "fltp", "f1": 0.1 if size == "paper" else 0.2})]
+    for f2 in (0.15, 0.30) if size == "paper" else (0.3, 0.6):
+        for s in ("fltp-nll", "fltp-au"):
+            out.append((f"{s}/f2-{f2:g}", {"strategy": s, "f2": f2, "f1": 0.1 if size == "paper" else 0.2}))
+    return out
+
+
+def _mixture(size: str) -> list[tuple[str, dict[str, Any]]]:
+    mixes = [(0.75, 0, 0.25), (0.75, 0.25, 0), (0.5, 0, 0.5), (0.5, 0.5, 0), (0.25, 0, 0.75), (0.25, 0.75, 0)]
+    return [(f"mix-{h:g}-{m:g}-{e:g}", {"strategy": "fltp-dr", "nu": 1 if size == "small" else 15,
+                                        "mixture": f"{h:g},{m:g},{e:g}"}) for h, m, e in mixes]
+
+
+def _f1(size: str) -> list[tuple[str, dict[str, Any]]]:
+    clients = CLIENTS.get(size, 4)
+    return [(f"f1-{f:g}", {"strategy": "fltp-dr", "f1": f, "nu": max(1, int(f * clients) // 2)})
+            for f in (0.1, 0.2, 0.3)]
+
+
+def _nu(size: str) -> list[tuple[str, dict[str, Any]]]:
+    values = (0, 10, 15, 30) if size == "paper" else (0, 1, 2, 3)
+    return [(f"nu-{n}", {"strategy": "fltp-dr", "f1": 0.3, "nu": n}) for n in values]
+
+
+def _complexity_grid(size: str) -> list[tuple[str, dict[str, Any]]]:
+    return [(f"train-{s}", {"strategy": "fltp", "mixture": mix})
+            for s, mix in (("E", "0,0,1"), ("M", "0,1,0"), ("H", "1,0,0"), ("mixed", ""))]
+
+
+def _beyond(size: str) -> list[tuple[str, dict[str, Any]]]:
+    nu = 1 if size == "small" else 15
+    return [("random", {"strategy": "fltp"}), ("fltp-dr", {"strategy": "fltp-dr", "nu": nu}),
+            ("power-of-choice", {"strategy": "power-of-choice", "f2": 0.6}), ("oort", {"strategy": "oort"}),
+            ("fltp-dr-prob", {"strategy": "fltp-dr-prob", "nu": nu}),
+            ("fltp-dr-prob-hajek", {"strategy": "fltp-dr-prob", "nu": nu, "aggregation": "hajek"}),
+            ("fltp-dr-stale2", {"strategy": "fltp-dr", "nu": nu, "max-staleness": 2})]
+
+
+def _smoke(size: str) -> list[tuple[str, dict[str, Any]]]:
+    return [("random", {"strategy": "fltp"}), ("fltp-dr", {"strategy": "fltp-dr", "nu": 1})]
+
+
+STUDIES: dict[str, Study] = {s.name: s for s in (
+    Study("selection", "Random, High Loss, FLTP-NLL, High Rank + Random, FLTP-DR at several α (paper Table "
+          "'Performance comparison across selection methods')", _selection, "random"),
+    Study("uncertainty", "FLTP vs FLTP-NLL / FLTP-AU at two f2 (paper Table 'Performance on Argoverse "
+          "Validation Set')", _uncertainty, "fltp"),
+    Study("mixture", "training mixture Mix(p_H, p_M, p_E) (paper Table 'Consolidated', Panel A)", _mixture,
+          "mix-0.25-0-0.75"),
+    Study("f1", "selection ratio f1 (Panel B)", _f1, "f1-0.1"),
+    Study("nu", "balance ν of FLTP-DR (Panel C)", _nu, "nu-0"),
+    Study("complexity-grid", "training complexity E / M / H / mixed, validated per stratum (paper Fig. "
+          "'complexity analysis')", _complexity_grid, "train-mixed"),
+    Study("beyond", "Power-of-Choice, Oort, FLTP-DR-prob with and without Hájek weighting, FLTP-DR with "
+          "reused losses, against Random and FLTP-DR", _beyond, "random"),
+    Study("smoke", "two cells, two rounds on synthetic:tiny (the CI end-to-end test)", _smoke, "random",
+          sizes=("smoke",), seeds={"smoke": (0,)}),
+)}
+
+
+def get_study(name: str) -> Study:
+    try:
+        return STUDIES[name]
+    except KeyError:
+        raise ValueError(f"unknown study {name!r}; choose from {sorted(STUDIES)}") from None

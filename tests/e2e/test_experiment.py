@@ -1,0 +1,48 @@
+"""`fltp experiment`: a two-cell, two-round study end to end through `flwr run`, resumed, and its report
+rebuilt from the round logs alone."""
+
+from __future__ import annotations
+
+import pandas as pd
+import pytest
+
+from fltp_flower.experiments.results import write_report
+from fltp_flower.experiments.runner import is_finished, jobs, run_study
+from fltp_flower.experiments.studies import get_study
+
+pytestmark = pytest.mark.slow
+
+
+def test_smoke_study_runs_skips_finished_cells_and_rebuilds_its_report(flower, tmp_path) -> None:
+    study = get_study("smoke")
+    root = tmp_path / "experiments"
+    said: list[str] = []
+    todo = run_study(study, "smoke", None, root, echo=said.append, flwr_home=flower.flwr_home,
+                     runs=flower.runs_home, base_env=flower.env)
+    assert len(todo) == 2 and all(is_finished(j.log, 2) for j in todo)
+    assert any("flwr run" in line and "strategy=\"fltp-dr\"" in line for line in said)  # the reproducible command
+    assert any("round 2/2" in line for line in said)
+    assert not list(flower.runs_home.glob("*/final_model.pt"))  # weights are not kept
+    report = write_report(study, "smoke", None, root)
+    results = pd.read_csv(report.parent / "results.csv")
+    assert set(results["cell"]) == {"random", "fltp-dr"}
+    assert sorted(results.groupby("cell")["round"].max()) == [2, 2]
+    assert results[["minADE", "cv/minADE", "cv/minFDE"]].notna().all().all()
+    text = report.read_text()
+    assert "| fltp-dr |" in text and "| random |" in text and "curves.png" in text
+    assert (report.parent / "curves.png").stat().st_size > 0
+    first_csv = (report.parent / "results.csv").read_bytes()
+
+    again: list[str] = []
+    run_study(study, "smoke", None, root, echo=again.append, flwr_home=flower.flwr_home, runs=flower.runs_home,
+              base_env=flower.env)
+    assert again == ["[experiment] smoke (smoke): 2 runs, 2 already done"]  # nothing re-run
+
+    for name in ("results.csv", "results.md", "curves.png"):
+        (report.parent / name).unlink()
+    write_report(study, "smoke", None, root)  # from the logs alone
+    assert (report.parent / "results.csv").read_bytes() == first_csv
+
+    torn = jobs(study, "smoke", None, root)[1].log
+    torn.write_bytes(torn.read_bytes()[:120])
+    assert not is_finished(torn, 2)  # a torn log is re-run by the next `run`

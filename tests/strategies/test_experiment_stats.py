@@ -1,0 +1,80 @@
+"""The experiment runner's pure parts: study grids, config keys, paired statistics, the summary table."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+from scipy import stats
+
+from fltp_flower.experiments.results import final_rows, paired_interval, summary_table
+from fltp_flower.experiments.runner import is_finished, jobs
+from fltp_flower.experiments.studies import SIZES, STUDIES, Cell, get_study
+
+
+def test_every_study_builds_its_cells_at_every_size_with_distinct_names() -> None:
+    for study in STUDIES.values():
+        for size in study.sizes:
+            cells = study.cells(size)
+            names = [c.name for c in cells]
+            assert len(names) == len(set(names)) >= 2, study.name
+            assert study.reference in {n.split("/")[0] for n in names}, study.name
+            for c in cells:
+                assert c.config["strategy"] and c.config["num-server-rounds"] >= 1 and c.clients >= 2
+    assert set(SIZES) == {"small", "paper"}
+    paper = {c.name: c for c in get_study("selection").cells("paper")}
+    assert paper["fltp-dr/alpha0.1"].clients == 100 and paper["fltp-dr/alpha0.1"].config["nu"] == 15
+
+
+def test_cell_key_changes_with_any_setting_and_the_seed() -> None:
+    cell = Cell("a", {"strategy": "fltp", "lr": 0.003}, 10)
+    assert cell.key(0) == Cell("b", {"lr": 0.003, "strategy": "fltp"}, 10).key(0)  # order-free, name-free
+    assert len({cell.key(0), cell.key(1), Cell("a", {"strategy": "fltp", "lr": 0.001}, 10).key(0),
+                Cell("a", {"strategy": "fltp", "lr": 0.003}, 12).key(0)}) == 4
+
+
+def test_reference_is_the_same_group_when_it_exists() -> None:
+    sel = get_study("selection")
+    names = [c.name for c in sel.cells("small")]
+    assert sel.reference_of("fltp-dr/alpha1", names) == "random/alpha1"
+    unc = get_study("uncertainty")
+    assert unc.reference_of("fltp-nll/f2-0.3", [c.name for c in unc.cells("small")]) == "fltp"
+
+
+def test_paired_interval_is_the_paired_t_interval() -> None:
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(1.0, 0.2, 5), rng.normal(1.1, 0.2, 5)
+    mean, lo, hi = paired_interval(a - b)
+    ref = stats.ttest_rel(a, b).confidence_interval(0.95)
+    assert (lo, hi) == pytest.approx((ref.low, ref.high)) and mean == pytest.approx(np.mean(a - b))
+    one = paired_interval(np.array([0.3]))
+    assert one[0] == 0.3 and np.isnan(one[1]) and np.isnan(one[2])
+
+
+def test_summary_table_pairs_by_seed_and_marks_distinguishable_differences() -> None:
+    rows = []
+    for seed in range(4):
+        for cell, shift in (("random", 0.0), ("better", -0.5), ("same", 0.0)):
+            noise = 0.01 * ((seed * 7 + len(cell)) % 5 - 2)
+            for rnd, extra in ((1, 1.0), (2, 0.0)):
+                rows.append({"cell": cell, "seed": seed, "round": rnd, "minADE": 2.0 + seed + shift + noise + extra,
+                             "minFDE": 4.0 + seed + shift + noise + extra, "MR": 0.5,
+                             "cv/minADE": 3.0, "cv/minFDE": 10.0})
+    final = final_rows(pd.DataFrame(rows))
+    assert set(final["round"]) == {2}
+    table = summary_table(final, lambda c: "random", ["random", "better", "same"]).set_index("cell")
+    assert table.loc["better", "ΔminADE"].endswith("*") and table.loc["better", "ΔminADE"].startswith("-0.5")
+    assert not table.loc["same", "ΔminADE"].endswith("*")
+    ref = final[final["cell"] == "random"]
+    beats = int(((ref["minADE"] < ref["cv/minADE"]) & (ref["minFDE"] < ref["cv/minFDE"])).sum())
+    assert 0 < beats < 4 and table.loc["random", "beats CV"] == f"{beats}/4"
+    assert "ΔminADE" not in table.columns or pd.isna(table.loc["random", "ΔminADE"])
+
+
+def test_missing_and_torn_logs_are_not_finished(tmp_path) -> None:
+    study = get_study("smoke")
+    todo = jobs(study, "smoke", None, tmp_path)
+    assert len(todo) == 2 and all(not is_finished(j.log, 2) for j in todo)
+    todo[0].log.parent.mkdir(parents=True)
+    todo[0].log.write_bytes(b"\x89MCAP0\r\n" + b"\0" * 40)
+    assert not is_finished(todo[0].log, 2)
