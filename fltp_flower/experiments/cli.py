@@ -49,7 +49,8 @@ def list_cmd(size: str = "small") -> None:
         seeds = study.seeds.get(size, (0,))
         typer.echo(f"{study.name}: {len(cells)} cells x {len(seeds)} seeds - {study.description}")
         for cell in cells:
-            typer.echo(f"    {cell.name}  (C={cell.clients}, R={cell.config['num-server-rounds']})")
+            what = f"train-central, {cell.length} epochs" if cell.central else f"R={cell.length}"
+            typer.echo(f"    {cell.name}  (C={cell.clients}, {what})")
 
 
 @experiment_app.command("run")

@@ -32,6 +32,10 @@ def collect(todo: list[Job]) -> pd.DataFrame:
     for job in todo:
         if not job.log.exists():
             continue
+        if job.cell.central:  # metrics.csv of `fltp train-central`: one row per epoch
+            for rec in pd.read_csv(job.log).to_dict("records"):
+                rows.append({"cell": job.cell.name, "seed": job.seed, "round": int(rec.pop("epoch")), **rec})
+            continue
         run = load_run(job.log)
         ev = run.eval
         cv_cols = [c for c in ev.columns if c.startswith(CV_PREFIX)]
@@ -114,14 +118,15 @@ def write_report(study: Study, size: str, seeds: list[int] | None, root: Path) -
     atomic_write_text(folder / "results.csv", results.to_csv(index=False))
     order = [c.name for c in study.cells(size)]
     table = summary_table(final_rows(results), lambda c: study.reference_of(c, order), order)
-    runs = [load_run(j.log) for j in todo if j.log.exists()]
+    federated = [j for j in todo if j.log.exists() and not j.cell.central]
+    runs = [load_run(j.log) for j in federated]
     save_figure(curves_figure(runs), folder / "curves.png")
     figures = ["curves.png"]
     if any(not r.selection.empty for r in runs):
         from viz.selection import selection_figure
 
         first = {}
-        for job, run in zip([j for j in todo if j.log.exists()], runs):
+        for job, run in zip(federated, runs):
             first.setdefault(job.cell.name, run)
         for cell, run in first.items():
             if run.selection.empty:

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from fltp_flower.data.errors import DataError
-from fltp_flower.data.files import atomic_write
+from fltp_flower.data.files import atomic_write, atomic_write_text
 from fltp_flower.experiments.studies import Cell, Study
 from fltp_flower.flower_processes import QUIET_FLOWER_ENV, run_config_arg, stop_processes_with_home
 from fltp_flower.recording.mcap_log import read_run_log
@@ -39,8 +39,16 @@ class Job:
     seed: int
     log: Path
 
-    def command(self, app: Path = REPO) -> list[str]:
-        """The plain `flwr run` command of this job (printed, so that it can be run by hand)."""
+    def command(self, app: Path = REPO, manifest: Path | None = None, out: Path | None = None) -> list[str]:
+        """The plain `flwr run` (or, for a central cell, `fltp train-central`) command of this job; printed,
+        so that it can be run by hand."""
+        if self.cell.central:
+            c = self.cell.config
+            cmd = [str(Path(sys.executable).parent / "fltp"), "train-central", "--data", str(c["data"]),
+                   "--model", str(c["model"]), "--epochs", str(c["epochs"]), "--batch-size", str(c["batch-size"]),
+                   "--lr", str(c["lr"]), "--seed", str(self.seed), "--val-size", str(c["val-size"]),
+                   "--manifest", str(manifest or "<manifest>"), "--out", str(out or "<out>"), "--threads", "2"]
+            return cmd + (["--client", str(c["client"])] if "client" in c else [])
         return [str(Path(sys.executable).parent / "flwr"), "run", str(app), "--stream",
                 "--run-config", run_config_arg(self.cell.run_config(self.seed)),
                 "--federation-config", f"num-supernodes={self.cell.clients} client-resources-num-cpus=1"]
@@ -51,13 +59,21 @@ def jobs(study: Study, size: str, seeds: list[int] | None, root: Path) -> list[J
     seeds of every method)."""
     chosen = list(seeds) if seeds else list(study.seeds.get(size, (0,)))
     folder = root / study.name / size
-    return [Job(cell, s, folder / cell.name / f"seed{s}-{cell.key(s)}.mcap") for s in chosen for cell in study.cells(size)]
+    return [Job(cell, s, folder / cell.name / f"seed{s}-{cell.key(s)}.{'csv' if cell.central else 'mcap'}")
+            for s in chosen for cell in study.cells(size)]
 
 
 def is_finished(log: Path, rounds: int) -> bool:
-    """The log is readable and holds the evaluation of round `rounds` (a torn or partial log is not)."""
+    """The log is readable and holds the evaluation of round (or epoch) `rounds` (a torn or partial log is
+    not). Central cells keep `metrics.csv` (one row per epoch) instead of a round log."""
     if not log.exists():
         return False
+    if log.suffix == ".csv":
+        try:
+            epochs = [int(line.split(",", 1)[0]) for line in log.read_text().splitlines()[1:] if line]
+        except (OSError, ValueError):
+            return False
+        return rounds in epochs
     try:
         topics = read_run_log(log)
     except DataError:
@@ -99,6 +115,28 @@ def run_job(job: Job, flwr_home: Path, runs: Path, progress: Callable[[str], Non
     shutil.rmtree(new[-1], ignore_errors=True)
 
 
+def run_central_job(job: Job, progress: Callable[[str], None], base_env: Mapping[str, str] | None = None) -> None:
+    """`fltp train-central` on the manifest the federated cells of this seed use; keeps its metrics.csv."""
+    from fltp_flower.corpus import ensure_manifest, manifest_path, open_corpus
+
+    c = job.cell.config
+    corpus = open_corpus(str(c["data"]))
+    ensure_manifest(corpus, job.cell.clients, float(c["alpha"]), job.seed, int(c["val-size"]))
+    manifest = manifest_path(corpus, job.cell.clients, float(c["alpha"]), job.seed, int(c["val-size"]))
+    with tempfile.TemporaryDirectory(prefix="fltp-central-") as out:
+        cmd = job.command(manifest=manifest, out=Path(out))
+        env = {**(os.environ if base_env is None else base_env), "OMP_NUM_THREADS": "2"}
+        proc = subprocess.run(cmd, check=False, env=env, capture_output=True, text=True)
+        metrics = Path(out) / "metrics.csv"
+        if proc.returncode != 0 or not is_finished(metrics, job.cell.length):
+            raise RuntimeError(f"{job.cell.name} seed {job.seed}: train-central failed (exit {proc.returncode}):\n"
+                               + (proc.stdout + proc.stderr)[-3000:])
+        text = metrics.read_text()
+    job.log.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(job.log, text)
+    progress(f"{job.cell.length} epochs")
+
+
 def run_study(study: Study, size: str, seeds: list[int] | None, root: Path,
               echo: Callable[[str], None] = print, timeout_s: float = 6 * 3600,
               flwr_home: Path | None = None, runs: Path | None = None,
@@ -107,7 +145,7 @@ def run_study(study: Study, size: str, seeds: list[int] | None, root: Path,
     the study gets a Flower home of its own, and the local SuperLink it starts is stopped at the end (by
     PID); with one (and its SuperLink's `runs` folder) that SuperLink is used and left running."""
     todo = jobs(study, size, seeds, root)
-    left = [j for j in todo if not is_finished(j.log, int(j.cell.config["num-server-rounds"]))]
+    left = [j for j in todo if not is_finished(j.log, j.cell.length)]
     echo(f"[experiment] {study.name} ({size}): {len(todo)} runs, {len(todo) - len(left)} already done")
     if not left:
         return todo
@@ -125,8 +163,11 @@ def run_study(study: Study, size: str, seeds: list[int] | None, root: Path,
             echo(f"[experiment] run {i}/{len(left)}: {job.cell.name} seed {job.seed}{eta}\n  "
                  + " ".join(_quote(a) for a in job.command()))
             started = time.monotonic()
-            run_job(job, home, runs_dir, lambda msg, j=job: echo(f"  {j.cell.name} seed {j.seed}: {msg}"),
-                    timeout_s, base_env)
+            say = (lambda msg, j=job: echo(f"  {j.cell.name} seed {j.seed}: {msg}"))
+            if job.cell.central:
+                run_central_job(job, say, base_env)
+            else:
+                run_job(job, home, runs_dir, say, timeout_s, base_env)
             durations.append(time.monotonic() - started)
             echo(f"[experiment] done in {durations[-1]:.0f} s -> {job.log}")
     finally:

@@ -32,11 +32,24 @@ SMOKE = {"data": "synthetic:tiny", "model": "hivt-64", "num-server-rounds": 2, "
 
 @dataclass(frozen=True)
 class Cell:
-    """One configuration of a study: `config` overrides the size's base run config; `clients` = C."""
+    """One configuration of a study: `config` overrides the size's base run config; `clients` = C.
+
+    A cell with `config["kind"] == "central"` is not a federated run but `fltp train-central` on the
+    federated runs' manifest (same partition, same validation set): on every client's data, or with
+    `config["client"]` on that client's partition only ("w/o FL"), for `config["epochs"]` epochs."""
 
     name: str
     config: dict[str, Any]
     clients: int
+
+    @property
+    def central(self) -> bool:
+        return self.config.get("kind") == "central"
+
+    @property
+    def length(self) -> int:
+        """Rounds (federated) or epochs (central) a finished log holds."""
+        return int(self.config["epochs"] if self.central else self.config["num-server-rounds"])
 
     def run_config(self, seed: int) -> dict[str, Any]:
         return {**self.config, "seed": seed}
@@ -79,6 +92,14 @@ class Study:
             config = {**base, **overrides}
             out.append(Cell(name, config, int(config.pop("clients", clients))))
         return out
+
+
+def _fl_vs_local(size: str) -> list[tuple[str, dict[str, Any]]]:
+    f1 = 0.1 if size == "paper" else 0.3
+    epochs = {"paper": (60, 200), "small": (12, 40)}.get(size, (1, 1))
+    return [("fltp", {"strategy": "fltp", "f1": f1}),
+            ("centralized", {"kind": "central", "epochs": epochs[0]}),
+            ("client0-without-fl", {"kind": "central", "client": 0, "epochs": epochs[1]})]
 
 
 def _selection(size: str) -> list[tuple[str, dict[str, Any]]]:
@@ -136,6 +157,9 @@ def _smoke(size: str) -> list[tuple[str, dict[str, Any]]]:
 
 
 STUDIES: dict[str, Study] = {s.name: s for s in (
+    Study("fl-vs-local", "FLTP vs one client trained only on its own data vs centralized training on all of "
+          "it, on the same validation set (paper Table 'Performance on Argoverse Validation Set')", _fl_vs_local,
+          "fltp"),
     Study("selection", "Random, High Loss, FLTP-NLL, High Rank + Random, FLTP-DR at several α (paper Table "
           "'Performance comparison across selection methods')", _selection, "random"),
     Study("uncertainty", "FLTP vs FLTP-NLL / FLTP-AU at two f2 (paper Table 'Performance on Argoverse "

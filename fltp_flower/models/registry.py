@@ -1,6 +1,6 @@
 """Model families behind one interface: build, featurise, collate, loss, target prediction.
 
-Names: "hivt-64", "hivt-128" (HiVT presets), "hpnet" (official size), "hpnet-small" (CPU preset).
+Names: "hivt-64", "hivt-128" (HiVT presets), "hivt-32" (a smaller CPU preset, not an official size), "hpnet" (official size), "hpnet-small" (CPU preset).
 """
 
 from __future__ import annotations
@@ -107,6 +107,7 @@ def _hpnet_family(name: str) -> ModelFamily:
 FAMILIES: dict[str, Callable[[str], ModelFamily]] = {
     "hivt-64": _hivt_family,
     "hivt-128": _hivt_family,
+    "hivt-32": _hivt_family,
     "hpnet": _hpnet_family,
     "hpnet-small": _hpnet_family,
 }

@@ -121,3 +121,21 @@ def test_unreadable_manifest_files(tmp_path: Path) -> None:
         read_manifest(tmp_path / "absent.json")
     (tmp_path / "ok.json").write_text(good)
     assert read_manifest(tmp_path / "ok.json").to_dict() == json.loads(good)
+
+
+def test_run_config_mixture_parses_and_keys_its_own_manifest(tmp_path: Path) -> None:
+    from types import SimpleNamespace
+
+    from fltp_flower.config import RunConfig
+    from fltp_flower.corpus import manifest_path
+
+    assert RunConfig().mixture_tuple() is None
+    assert RunConfig(mixture="0.5,0.5,0").mixture_tuple() == (0.5, 0.5, 0.0)
+    for bad in ("0.5,0.5", "a,b,c", "0.6,0.6,0", "-0.5,1,0.5"):
+        with pytest.raises(ValueError, match="mixture"):
+            RunConfig(mixture=bad).mixture_tuple()
+    corpus = SimpleNamespace(work=tmp_path)
+    plain = manifest_path(corpus, 10, 0.5, 0, 60)  # type: ignore[arg-type]
+    mixed = manifest_path(corpus, 10, 0.5, 0, 60, (0.75, 0.25, 0.0))  # type: ignore[arg-type]
+    assert plain != mixed and plain.parent == mixed.parent
+    assert manifest_path(corpus, 10, 0.5, 0, 60, (0.75, 0.25, 0.0)) == mixed  # type: ignore[arg-type]

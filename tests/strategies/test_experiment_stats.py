@@ -20,7 +20,7 @@ def test_every_study_builds_its_cells_at_every_size_with_distinct_names() -> Non
             assert len(names) == len(set(names)) >= 2, study.name
             assert study.reference in {n.split("/")[0] for n in names}, study.name
             for c in cells:
-                assert c.config["strategy"] and c.config["num-server-rounds"] >= 1 and c.clients >= 2
+                assert (c.central or c.config["strategy"]) and c.length >= 1 and c.clients >= 2
     assert set(SIZES) == {"small", "paper"}
     paper = {c.name: c for c in get_study("selection").cells("paper")}
     assert paper["fltp-dr/alpha0.1"].clients == 100 and paper["fltp-dr/alpha0.1"].config["nu"] == 15
@@ -71,6 +71,18 @@ def test_summary_table_pairs_by_seed_and_marks_distinguishable_differences() -> 
     assert "ΔminADE" not in table.columns or pd.isna(table.loc["random", "ΔminADE"])
 
 
+def test_central_cells_use_train_central_on_the_federated_manifest() -> None:
+    from fltp_flower.experiments.runner import Job
+
+    cells = {c.name: c for c in get_study("fl-vs-local").cells("small")}
+    local = cells["client0-without-fl"]
+    assert local.central and not cells["fltp"].central and local.length == local.config["epochs"]
+    cmd = Job(local, 1, __import__("pathlib").Path("x.csv")).command(manifest="/m.json", out="/o")
+    assert cmd[1] == "train-central" and cmd[cmd.index("--manifest") + 1] == "/m.json"
+    assert cmd[cmd.index("--client") + 1] == "0" and cmd[cmd.index("--seed") + 1] == "1"
+    assert "--client" not in Job(cells["centralized"], 1, __import__("pathlib").Path("x.csv")).command()
+
+
 def test_missing_and_torn_logs_are_not_finished(tmp_path) -> None:
     study = get_study("smoke")
     todo = jobs(study, "smoke", None, tmp_path)
@@ -78,3 +90,6 @@ def test_missing_and_torn_logs_are_not_finished(tmp_path) -> None:
     todo[0].log.parent.mkdir(parents=True)
     todo[0].log.write_bytes(b"\x89MCAP0\r\n" + b"\0" * 40)
     assert not is_finished(todo[0].log, 2)
+    csv = tmp_path / "metrics.csv"
+    csv.write_text("epoch,minADE\n1,3.0\n2,2.5\n")
+    assert is_finished(csv, 2) and not is_finished(csv, 3)

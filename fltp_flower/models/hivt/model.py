@@ -46,6 +46,8 @@ class HiVTConfig:
 PRESETS: dict[str, HiVTConfig] = {
     "hivt-64": HiVTConfig(embed_dim=64),
     "hivt-128": HiVTConfig(embed_dim=128),
+    # not an official size: a CPU preset tried for the small studies (docs/experiments.md: too slow to learn)
+    "hivt-32": HiVTConfig(embed_dim=32, num_heads=4, num_temporal_layers=2, num_global_layers=2),
 }
 
 
