@@ -8,19 +8,31 @@ Per round r (times between the server's log records):
   select    candidates -> selection (the selector, and the Hájek replay when on);
   train     selection -> /fl/round/train: the selected clients' local training, messages and Ray scheduling;
             `client compute` is the longest client-reported training duration of the round;
-  aggregate + evaluate   train -> /fl/round/eval (or the next candidates when r is not evaluated): update
-            validation, FedAvg, central evaluation on the validation set, checkpoint, recording.
+  aggregate + evaluate   train -> /fl/round/eval: update validation, FedAvg, central evaluation on the
+            validation set, checkpoint, recording (0 in a round that is not evaluated: its FedAvg and
+            checkpoint then count in the next round's query).
 Prints each round and the mean share of each phase; start-up (before the round-0 evaluation) separately.
 """
 
 from __future__ import annotations
 
 import argparse
+import struct
 from pathlib import Path
+
+from mcap.exceptions import McapError
 
 from fltp_flower.recording.mcap_log import iter_log
 
 PHASES = ("query", "select", "train", "aggregate+eval")
+
+
+def _complete_records(mcap: Path):
+    """The log's records up to where a still-running (or killed) run's file is cut off."""
+    try:
+        yield from iter_log(mcap)
+    except (McapError, struct.error, EOFError, ValueError):
+        return
 
 
 def phases(mcap: Path) -> tuple[float, dict[int, dict[str, float]]]:
@@ -28,7 +40,7 @@ def phases(mcap: Path) -> tuple[float, dict[int, dict[str, float]]]:
     times: dict[tuple[str, int], float] = {}
     client: dict[int, float] = {}
     first = None
-    for topic, t_ns, msg in iter_log(mcap):
+    for topic, t_ns, msg in _complete_records(mcap):
         t = t_ns / 1e9
         first = t if first is None else first
         r = int(msg.get("round", -1))
@@ -40,11 +52,12 @@ def phases(mcap: Path) -> tuple[float, dict[int, dict[str, float]]]:
     out: dict[int, dict[str, float]] = {}
     previous_end = start
     for r in rounds:
-        cand = times.get(("/fl/round/candidates", r))
         sel = times[("/fl/round/selection", r)]
+        cand = times.get(("/fl/round/candidates", r), sel)
         train = times.get(("/fl/round/train", r), sel)
-        end = times.get(("/fl/round/eval", r), times.get(("/fl/round/candidates", r + 1), train))
-        cand = sel if cand is None else cand
+        # an evaluated round ends with its eval record; another ends with its train record (FedAvg, a fraction
+        # of a second, is then counted in the next round's query)
+        end = times.get(("/fl/round/eval", r), train)
         out[r] = {"query": cand - previous_end, "select": sel - cand, "train": train - sel,
                   "aggregate+eval": end - train, "client": client.get(r, 0.0)}
         previous_end = end

@@ -18,9 +18,10 @@ SIZES = ("small", "paper")
 
 # The shared part of every cell, per size (run-config keys as in pyproject's [tool.flwr.app.config]).
 BASE: dict[str, dict[str, Any]] = {
-    "small": {"data": "synthetic:medium", "model": "hivt-64", "num-server-rounds": 20, "f1": 0.3, "f2": 1.0,
-              "local-epochs": 2, "batch-size": 32, "lr": 0.003, "alpha": 0.5, "val-size": 60,
-              "eval-interval": 2, "record-scenes": 0},
+    # chosen on a pilot with seed 7 (docs/logs/pilot-small-seed7/), never on the studies' seeds 0-2
+    "small": {"data": "synthetic:medium", "model": "hivt-64", "num-server-rounds": 12, "f1": 0.3, "f2": 1.0,
+              "local-epochs": 5, "batch-size": 32, "lr": 0.003, "alpha": 0.5, "val-size": 60,
+              "eval-interval": 4, "record-scenes": 0},
     "paper": {"data": "synthetic:large", "model": "hivt-64", "num-server-rounds": 250, "f1": 0.1, "f2": 1.0,
               "local-epochs": 4, "batch-size": 32, "lr": 0.0005, "alpha": 0.5, "val-size": 600,
               "eval-interval": 10, "record-scenes": 6},
