@@ -1,6 +1,6 @@
 """Model families behind one interface: build, featurise, collate, loss, target prediction.
 
-Names: "hivt-64", "hivt-128" (HiVT presets), "hivt-32" (a smaller CPU preset, not an official size), "hpnet" (official size), "hpnet-small" (CPU preset).
+Names: "hivt-64", "hivt-128" (HiVT presets), "hivt-32" (a smaller CPU preset, not an official size), "hpnet" (official size), "hpnet-small" (CPU preset), and their "-stable" variants (HPNet with the angle_cut_eps option).
 """
 
 from __future__ import annotations
@@ -110,6 +110,8 @@ FAMILIES: dict[str, Callable[[str], ModelFamily]] = {
     "hivt-32": _hivt_family,
     "hpnet": _hpnet_family,
     "hpnet-small": _hpnet_family,
+    "hpnet-stable": _hpnet_family,  # the named option angle_cut_eps (README, Models)
+    "hpnet-small-stable": _hpnet_family,
 }
 
 

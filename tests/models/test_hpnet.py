@@ -13,6 +13,7 @@ from fltp_flower.data.scene import LaneMap, Scene
 from fltp_flower.models.hpnet.features import augment, collate_hpnet, hpnet_sample, target_future
 from fltp_flower.models.hpnet.loss import hpnet_loss, predict_mask
 from fltp_flower.models.hpnet.map_encoder import reachable_edges
+from fltp_flower.models.hpnet.geometry import STABLE_ANGLE_CUT_EPS
 from fltp_flower.models.hpnet.model import HPNet, hpnet_official, hpnet_small
 
 torch.set_num_threads(1)
@@ -121,8 +122,10 @@ def test_loss_decreases_on_fixed_batch() -> None:
     assert losses[-1] < 0.8 * losses[0] and losses[-1] < min(losses[:5])
 
 
-@pytest.mark.parametrize("config", [hpnet_small(), hpnet_official(hidden_dim=32, num_heads=4)])
+@pytest.mark.parametrize("config", [hpnet_small(angle_cut_eps=STABLE_ANGLE_CUT_EPS),
+                                    hpnet_official(hidden_dim=32, num_heads=4, angle_cut_eps=STABLE_ANGLE_CUT_EPS)])
 def test_predict_target_invariant_to_rotation_and_translation(config) -> None:
+    """With the named option `angle_cut_eps` the outputs do not depend on the scene's frame."""
     model = HPNet(config, seed=2).eval()
     scene = _scene(3, num_agents=5)
     moved = _transform_scene(scene, angle=2.1, shift=np.array([-350.0, 80.0]))
@@ -131,6 +134,19 @@ def test_predict_target_invariant_to_rotation_and_translation(config) -> None:
         torch.testing.assert_close(x, y, atol=1e-4, rtol=1e-4)
     ya, yb = target_future(_batch(scene))[0], target_future(_batch(moved))[0]
     torch.testing.assert_close(ya, yb, atol=1e-4, rtol=0)
+
+
+def test_official_branch_cut_is_the_default_and_is_not_rotation_invariant_on_collinear_steps() -> None:
+    """The default is the official maths (angle_cut_eps = 0): there, a track's previous step lying exactly
+    behind it gives atan2 = +π or −π by rounding, so a rotated copy of the scene can get other outputs.
+    This is why the named option exists (README, Models)."""
+    assert hpnet_official().angle_cut_eps == 0.0 and hpnet_small().angle_cut_eps == 0.0
+    assert HPNet.from_preset("hpnet-small-stable").config == hpnet_small(angle_cut_eps=STABLE_ANGLE_CUT_EPS)
+    model = HPNet(hpnet_small(), seed=2).eval()
+    scene = _scene(3, num_agents=5)
+    moved = _transform_scene(scene, angle=2.1, shift=np.array([-350.0, 80.0]))
+    a, b = model.predict_target(_batch(scene)), model.predict_target(_batch(moved))
+    assert float((a[0] - b[0]).abs().max()) > 1e-3
 
 
 def test_invisible_steps_do_not_change_outputs() -> None:

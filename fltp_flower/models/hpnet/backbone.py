@@ -57,9 +57,11 @@ class Backbone(nn.Module):
         num_heads: int,
         dropout: float,
         checkpoint_lanes: bool = False,
+        angle_cut_eps: float = 0.0,
     ) -> None:
         super().__init__()
         self.checkpoint_lanes = checkpoint_lanes
+        self.angle_cut_eps = angle_cut_eps
         self.hidden_dim, self.num_modes = hidden_dim, num_modes
         self.num_historical_steps, self.num_future_steps = num_historical_steps, num_future_steps
         self.pos_duration, self.pred_duration = pos_duration, pred_duration
@@ -88,6 +90,11 @@ class Backbone(nn.Module):
         self.traj_refine = TwoLayerMLP(d, d, num_future_steps * 2)
         self.prob_decoder = TwoLayerMLP(d, d, 1)
         self.prob_norm = nn.Softmax(dim=-1)
+
+    def _relative(self, src_pos: torch.Tensor, src_heading: torch.Tensor, dst_pos: torch.Tensor,
+                  dst_heading: torch.Tensor) -> torch.Tensor:
+        """`relative_features` with this model's branch cut (`angle_cut_eps`; 0 = official)."""
+        return relative_features(src_pos, src_heading, dst_pos, dst_heading, cut_eps=self.angle_cut_eps)
 
     def _lane_attention(
         self, layer: GraphAttention, x_dst: torch.Tensor, edges: torch.Tensor, attr: torch.Tensor,
@@ -125,16 +132,16 @@ class Backbone(nn.Module):
         edges = graph.step_edges(valid, agent_ptr, self.pos_duration, self.pred_duration)
         t2m = edges.temporal
         t2m_attr = _with_interval(
-            relative_features(s_pos[t2m[0]], s_heading[t2m[0]], s_pos[t2m[1]], s_heading[t2m[1]]),
+            self._relative(s_pos[t2m[0]], s_heading[t2m[0]], s_pos[t2m[1]], s_heading[t2m[1]]),
             step_of[t2m[0]] - step_of[t2m[1]],
         )
         l2m = graph.lane_edges(lane_pos, lane_visible, lane_ptr, s_pos, s_valid, agent_ptr * H, self.l2a_radius)
-        l2m_attr = relative_features(lane_pos[l2m[0]], lane_heading[l2m[0]], s_pos[l2m[1]], s_heading[l2m[1]])
+        l2m_attr = self._relative(lane_pos[l2m[0]], lane_heading[l2m[0]], s_pos[l2m[1]], s_heading[l2m[1]])
         m2m_a = graph.within_radius(edges.agent, s_pos, self.a2a_radius)
-        m2m_a_attr = relative_features(s_pos[m2m_a[0]], s_heading[m2m_a[0]], s_pos[m2m_a[1]], s_heading[m2m_a[1]])
+        m2m_a_attr = self._relative(s_pos[m2m_a[0]], s_heading[m2m_a[0]], s_pos[m2m_a[1]], s_heading[m2m_a[1]])
         m2m_h = edges.history
         m2m_h_attr = _with_interval(
-            relative_features(s_pos[m2m_h[0]], s_heading[m2m_h[0]], s_pos[m2m_h[1]], s_heading[m2m_h[1]]),
+            self._relative(s_pos[m2m_h[0]], s_heading[m2m_h[0]], s_pos[m2m_h[1]], s_heading[m2m_h[1]]),
             step_of[m2m_h[0]] - step_of[m2m_h[1]],
         )
         m2m_s = graph.mode_edges(s_valid, K)
@@ -163,20 +170,20 @@ class Backbone(nn.Module):
 
         t2n = graph.expand_modes(t2m, K, source_has_modes=False)
         t2n_attr = _with_interval(
-            relative_features(s_pos[t2n[0]], s_heading[t2n[0]], q_pos[t2n[1]], q_heading[t2n[1]]),
+            self._relative(s_pos[t2n[0]], s_heading[t2n[0]], q_pos[t2n[1]], q_heading[t2n[1]]),
             step_of[t2n[0]] - step_of[t2n[1] // K] - F // 2,
         )
         l2n = graph.lane_edges(lane_pos, lane_visible, lane_ptr, q_pos, q_valid, agent_ptr * H * K, self.l2a_radius)
-        l2n_attr = relative_features(lane_pos[l2n[0]], lane_heading[l2n[0]], q_pos[l2n[1]], q_heading[l2n[1]])
+        l2n_attr = self._relative(lane_pos[l2n[0]], lane_heading[l2n[0]], q_pos[l2n[1]], q_heading[l2n[1]])
         n2n_a = graph.within_radius(graph.expand_modes(edges.agent, K), q_pos, self.a2a_radius)
         n2n_h = graph.expand_modes(m2m_h, K)
         n2n_h_attr = _with_interval(
-            relative_features(q_pos[n2n_h[0]], q_heading[n2n_h[0]], q_pos[n2n_h[1]], q_heading[n2n_h[1]]),
+            self._relative(q_pos[n2n_h[0]], q_heading[n2n_h[0]], q_pos[n2n_h[1]], q_heading[n2n_h[1]]),
             step_of[n2n_h[0] // K] - step_of[n2n_h[1] // K],
         )
 
         def pair_attr(e: torch.Tensor) -> torch.Tensor:
-            return relative_features(q_pos[e[0]], q_heading[e[0]], q_pos[e[1]], q_heading[e[1]])
+            return self._relative(q_pos[e[0]], q_heading[e[0]], q_pos[e[1]], q_heading[e[1]])
 
         n_embs = self.t2n_attn_layer(n_embs, t2n, self.t2m_emb_layer(t2n_attr), x_src=t_embs) + self._lane_attention(
             self.l2n_attn_layer, n_embs, l2n, l2n_attr, l_src

@@ -48,28 +48,34 @@ def traj_to_global(traj: torch.Tensor, position: torch.Tensor, heading: torch.Te
     return rotate(traj, heading.unsqueeze(-1)) + position.unsqueeze(-2)
 
 
-ANGLE_CUT_EPS = 1e-3  # rad; 0 reproduces the official branch cut exactly
+STABLE_ANGLE_CUT_EPS = 1e-3  # rad: the `angle_cut_eps` of the named option (HPNetConfig, "hpnet-stable-cut")
 
 
-def _shift_cut(angle: torch.Tensor) -> torch.Tensor:
-    """Angles in [−π, π] moved into [−π + ε, π + ε): the branch cut leaves the exact ±π direction.
+def _shift_cut(angle: torch.Tensor, eps: float) -> torch.Tensor:
+    """With eps > 0, angles in [−π, π] moved into [−π + ε, π + ε): the branch cut leaves the exact ±π direction.
+    eps = 0 returns `angle` unchanged (the official maths).
 
     In the official features the previous step of a track lies exactly behind the current one (the heading
     is that displacement's direction), as do collinear centerline vectors and antiparallel lanes; there
-    atan2 / wrapping returns +π or −π by float rounding, which breaks rotation invariance. Here it is +π.
+    atan2 / wrapping returns +π or −π by float rounding, which breaks rotation invariance. With eps it is +π.
     """
-    return torch.where(angle < -math.pi + ANGLE_CUT_EPS, angle + 2 * math.pi, angle)
+    if eps <= 0.0:
+        return angle
+    return torch.where(angle < -math.pi + eps, angle + 2 * math.pi, angle)
 
 
 def relative_features(
-    src_pos: torch.Tensor, src_heading: torch.Tensor, dst_pos: torch.Tensor, dst_heading: torch.Tensor
+    src_pos: torch.Tensor, src_heading: torch.Tensor, dst_pos: torch.Tensor, dst_heading: torch.Tensor,
+    cut_eps: float = 0.0,
 ) -> torch.Tensor:
     """[distance, angle, relative heading] of each source seen from its destination's frame: (E, 3).
 
-    As the official, except that both angles use the branch cut of `_shift_cut` (a documented deviation).
+    As the official; with `cut_eps` > 0 both angles use the shifted branch cut of `_shift_cut` (the named
+    option `angle_cut_eps`, a documented deviation).
     """
     length, theta = angle_and_length(to_local(src_pos, dst_pos, dst_heading))
-    return torch.stack([length, _shift_cut(theta), _shift_cut(wrap_angle(src_heading - dst_heading))], dim=-1)
+    return torch.stack([length, _shift_cut(theta, cut_eps), _shift_cut(wrap_angle(src_heading - dst_heading),
+                                                                        cut_eps)], dim=-1)
 
 
 def block_pairs(src_ptr: torch.Tensor, dst_ptr: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

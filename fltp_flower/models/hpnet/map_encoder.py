@@ -45,9 +45,11 @@ def reachable_edges(edge_index: torch.Tensor, num_hops: int, num_nodes: int) -> 
 class MapEncoder(nn.Module):
     """Lane-segment embeddings (L, D) from a collated HPNet batch (see `features.py` for the keys)."""
 
-    def __init__(self, hidden_dim: int, num_hops: int, num_heads: int, dropout: float) -> None:
+    def __init__(self, hidden_dim: int, num_hops: int, num_heads: int, dropout: float,
+                 angle_cut_eps: float = 0.0) -> None:
         super().__init__()
         self.hidden_dim = hidden_dim
+        self.angle_cut_eps = angle_cut_eps
         self.num_hops = num_hops
         self.c_emb_layer = TwoLayerMLP(1, hidden_dim, hidden_dim)
         self.l_emb_layer = TwoLayerMLP(4, hidden_dim, hidden_dim)
@@ -55,6 +57,11 @@ class MapEncoder(nn.Module):
         self.l2l_emb_layer = TwoLayerMLP(7, hidden_dim, hidden_dim)
         self.c2l_attn_layer = GraphAttention(hidden_dim, num_heads, dropout, True, False)
         self.l2l_attn_layer = GraphAttention(hidden_dim, num_heads, dropout, True, True)
+
+    def _relative(self, src_pos: torch.Tensor, src_heading: torch.Tensor, dst_pos: torch.Tensor,
+                  dst_heading: torch.Tensor) -> torch.Tensor:
+        """`relative_features` with this model's branch cut (`angle_cut_eps`; 0 = official)."""
+        return relative_features(src_pos, src_heading, dst_pos, dst_heading, cut_eps=self.angle_cut_eps)
 
     def lane_edges(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """All l2l edges: (edge_index (2, E), hop (E,) float, type one-hot (E, 3) float)."""
@@ -85,12 +92,12 @@ class MapEncoder(nn.Module):
         lane_pos, lane_heading = batch["lane_position"], batch["lane_heading"]
 
         c2l = batch["centerline_to_lane_edge_index"]
-        c2l_attr = relative_features(
+        c2l_attr = self._relative(
             batch["centerline_position"][c2l[0]], batch["centerline_heading"][c2l[0]],
             lane_pos[c2l[1]], lane_heading[c2l[1]],
         )
         l2l, hop, one_hot = self.lane_edges(batch)
-        l2l_attr = relative_features(lane_pos[l2l[0]], lane_heading[l2l[0]], lane_pos[l2l[1]], lane_heading[l2l[1]])
+        l2l_attr = self._relative(lane_pos[l2l[0]], lane_heading[l2l[0]], lane_pos[l2l[1]], lane_heading[l2l[1]])
         l2l_attr = torch.cat([l2l_attr, hop.unsqueeze(-1), one_hot], dim=-1)
 
         l_embs = self.c2l_attn_layer(

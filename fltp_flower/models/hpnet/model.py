@@ -23,7 +23,7 @@ from torch import nn
 
 from fltp_flower.data.scene import HISTORICAL_STEPS
 from fltp_flower.models.hpnet.backbone import Backbone
-from fltp_flower.models.hpnet.geometry import traj_to_local
+from fltp_flower.models.hpnet.geometry import STABLE_ANGLE_CUT_EPS, traj_to_local
 from fltp_flower.models.hpnet.layers import TwoLayerMLP, init_weights
 from fltp_flower.models.hpnet.map_encoder import MapEncoder
 
@@ -49,6 +49,8 @@ class HPNetConfig:
     dropout: float = 0.1
     laplace_scale: bool = True  # our extension (see module docstring)
     checkpoint_lanes: bool = False  # recompute lane attention in backward (less memory, same results)
+    angle_cut_eps: float = 0.0  # 0 = the official branch cut of the relative angles; > 0 (the named option, e.g.
+    # geometry.STABLE_ANGLE_CUT_EPS) moves it off the exact ±π direction of collinear inputs (docs: README Models)
 
 
 def hpnet_official(**overrides: object) -> HPNetConfig:
@@ -66,7 +68,12 @@ def hpnet_small(**overrides: object) -> HPNetConfig:
     return replace(base, **overrides)
 
 
-PRESETS = {"hpnet": hpnet_official, "hpnet-small": hpnet_small}
+def _stable(preset):  # the named option: the branch cut moved off ±π (rotation invariant, not the official maths)
+    return lambda **overrides: preset(**{"angle_cut_eps": STABLE_ANGLE_CUT_EPS, **overrides})
+
+
+PRESETS = {"hpnet": hpnet_official, "hpnet-small": hpnet_small,
+           "hpnet-stable": _stable(hpnet_official), "hpnet-small-stable": _stable(hpnet_small)}
 
 
 class HPNet(nn.Module):
@@ -90,8 +97,10 @@ class HPNet(nn.Module):
             num_heads=config.num_heads,
             dropout=config.dropout,
             checkpoint_lanes=config.checkpoint_lanes,
+            angle_cut_eps=config.angle_cut_eps,
         )
-        self.MapEncoder = MapEncoder(config.hidden_dim, config.num_hops, config.num_heads, config.dropout)
+        self.MapEncoder = MapEncoder(config.hidden_dim, config.num_hops, config.num_heads, config.dropout,
+                                     config.angle_cut_eps)
         if config.laplace_scale:
             d = config.hidden_dim
             self.laplace_scale_head = TwoLayerMLP(d, d, config.num_future_steps * 2)
@@ -101,7 +110,7 @@ class HPNet(nn.Module):
 
     @classmethod
     def from_preset(cls, name: str, seed: int = 0, **overrides: object) -> HPNet:
-        """"hpnet" (official size) or "hpnet-small"; overrides (e.g. dropout=0.0) replace config fields."""
+        """"hpnet" (official size), "hpnet-small", or their "-stable" variants (`angle_cut_eps`); overrides (e.g. dropout=0.0) replace config fields."""
         if name not in PRESETS:
             raise ValueError(f"unknown HPNet preset {name!r}; choose one of {sorted(PRESETS)}")
         return cls(PRESETS[name](**overrides), seed=seed)
