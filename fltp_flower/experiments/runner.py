@@ -125,6 +125,7 @@ def run_central_job(job: Job, progress: Callable[[str], None], base_env: Mapping
     manifest = manifest_path(corpus, job.cell.clients, float(c["alpha"]), job.seed, int(c["val-size"]))
     with tempfile.TemporaryDirectory(prefix="fltp-central-") as out:
         cmd = job.command(manifest=manifest, out=Path(out))
+        progress(" ".join(_quote(a) for a in cmd))
         env = {**(os.environ if base_env is None else base_env), "OMP_NUM_THREADS": "2"}
         proc = subprocess.run(cmd, check=False, env=env, capture_output=True, text=True)
         metrics = Path(out) / "metrics.csv"

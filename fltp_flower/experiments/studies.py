@@ -154,7 +154,8 @@ def _beyond(size: str) -> list[tuple[str, dict[str, Any]]]:
 
 
 def _smoke(size: str) -> list[tuple[str, dict[str, Any]]]:
-    return [("random", {"strategy": "fltp"}), ("fltp-dr", {"strategy": "fltp-dr", "nu": 1})]
+    return [("random", {"strategy": "fltp"}), ("fltp-dr", {"strategy": "fltp-dr", "nu": 1}),
+            ("centralized", {"kind": "central", "epochs": 1})]
 
 
 STUDIES: dict[str, Study] = {s.name: s for s in (
@@ -173,7 +174,8 @@ STUDIES: dict[str, Study] = {s.name: s for s in (
           "'complexity analysis')", _complexity_grid, "train-mixed"),
     Study("beyond", "Power-of-Choice, Oort, FLTP-DR-prob with and without Hájek weighting, FLTP-DR with "
           "reused losses, against Random and FLTP-DR", _beyond, "random"),
-    Study("smoke", "two cells, two rounds on synthetic:tiny (the CI end-to-end test)", _smoke, "random",
+    Study("smoke", "two federated cells of two rounds and a one-epoch centralized cell on synthetic:tiny (the "
+          "CI end-to-end test)", _smoke, "random",
           sizes=("smoke",), seeds={"smoke": (0,)}),
 )}
 

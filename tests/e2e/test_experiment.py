@@ -1,5 +1,6 @@
-"""`fltp experiment`: a two-cell, two-round study end to end through `flwr run`, resumed, and its report
-rebuilt from the round logs alone."""
+"""`fltp experiment`: a small study end to end — two federated cells of two rounds through `flwr run` and a
+one-epoch `fltp train-central` cell on the same manifest — skipped when finished, and its report rebuilt from
+the logs alone."""
 
 from __future__ import annotations
 
@@ -19,15 +20,17 @@ def test_smoke_study_runs_skips_finished_cells_and_rebuilds_its_report(flower, t
     said: list[str] = []
     todo = run_study(study, "smoke", None, root, echo=said.append, flwr_home=flower.flwr_home,
                      runs=flower.runs_home, base_env=flower.env)
-    assert len(todo) == 2 and all(is_finished(j.log, 2) for j in todo)
+    assert len(todo) == 3 and all(is_finished(j.log, j.cell.length) for j in todo)
     assert any("flwr run" in line and "strategy=\"fltp-dr\"" in line for line in said)  # the reproducible command
     assert any("round 2/2" in line for line in said)
     assert not list(flower.runs_home.glob("*/final_model.pt"))  # weights are not kept
     report = write_report(study, "smoke", None, root)
     results = pd.read_csv(report.parent / "results.csv")
-    assert set(results["cell"]) == {"random", "fltp-dr"}
-    assert sorted(results.groupby("cell")["round"].max()) == [2, 2]
-    assert results[["minADE", "cv/minADE", "cv/minFDE"]].notna().all().all()
+    assert set(results["cell"]) == {"random", "fltp-dr", "centralized"}
+    assert results.groupby("cell")["round"].max().to_dict() == {"random": 2, "fltp-dr": 2, "centralized": 1}
+    federated = results[results["cell"] != "centralized"]
+    assert federated[["minADE", "cv/minADE", "cv/minFDE"]].notna().all().all()
+    assert results["minADE"].notna().all()
     text = report.read_text()
     assert "| fltp-dr |" in text and "| random |" in text and "curves.png" in text
     assert (report.parent / "curves.png").stat().st_size > 0
@@ -36,7 +39,7 @@ def test_smoke_study_runs_skips_finished_cells_and_rebuilds_its_report(flower, t
     again: list[str] = []
     run_study(study, "smoke", None, root, echo=again.append, flwr_home=flower.flwr_home, runs=flower.runs_home,
               base_env=flower.env)
-    assert again == ["[experiment] smoke (smoke): 2 runs, 2 already done"]  # nothing re-run
+    assert again == ["[experiment] smoke (smoke): 3 runs, 3 already done"]  # nothing re-run
 
     for name in ("results.csv", "results.md", "curves.png"):
         (report.parent / name).unlink()

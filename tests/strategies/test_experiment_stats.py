@@ -86,7 +86,7 @@ def test_central_cells_use_train_central_on_the_federated_manifest() -> None:
 def test_missing_and_torn_logs_are_not_finished(tmp_path) -> None:
     study = get_study("smoke")
     todo = jobs(study, "smoke", None, tmp_path)
-    assert len(todo) == 2 and all(not is_finished(j.log, 2) for j in todo)
+    assert len(todo) == 3 and all(not is_finished(j.log, j.cell.length) for j in todo)
     todo[0].log.parent.mkdir(parents=True)
     todo[0].log.write_bytes(b"\x89MCAP0\r\n" + b"\0" * 40)
     assert not is_finished(todo[0].log, 2)
