@@ -28,7 +28,7 @@ from mcap.reader import NonSeekingReader
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import Writer
 
-from fltp_flower.data.errors import DataError
+from fltp_flower.data.errors import DataError, check_magic
 
 _NUM = {"type": "number"}
 _INT = {"type": "integer"}
@@ -157,16 +157,7 @@ def read_run_log(path: str | Path) -> dict[str, list[dict[str, Any]]]:
     """`read_log` for a file that must be a run's round log: DataError naming the file when it is missing,
     empty, not an MCAP file, cut off before its first complete record, unreadable, or not an fltp round log
     (no /fl/run message). A log torn after its first complete chunk (a killed run) is read as `read_log` does."""
-    path = Path(path)
-    try:
-        with path.open("rb") as f:
-            head = f.read(len(MCAP_MAGIC))
-    except OSError as exc:
-        raise DataError(path, f"cannot read the round log ({exc.strerror or exc})") from None
-    if not head:
-        raise DataError(path, "empty file, not a round log")
-    if head != MCAP_MAGIC:
-        raise DataError(path, "not an MCAP file (wrong magic bytes)")
+    path = check_magic(path, MCAP_MAGIC, "an MCAP round log")
     # torn inside a record raises struct/value errors rather than McapError
     out = _by_topic(path, (McapError, ValueError, struct.error, EOFError, UnicodeDecodeError))
     if not out.get("/fl/run"):

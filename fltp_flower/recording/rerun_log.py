@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 import rerun as rr
 
-from fltp_flower.data.errors import DataError
+from fltp_flower.data.errors import DataError, check_magic
 from fltp_flower.recording.rerun_blueprint import (
     AGENT_COLOR,
     GT_COLOR,
@@ -358,18 +358,9 @@ def check_recording(path: str | Path) -> int:
     """
     import warnings
 
-    path = Path(path)
-    if not path.is_file():
-        raise DataError(path, "no such .rrd file" if not path.exists() else "not a file, cannot be an .rrd")
-    try:
-        with path.open("rb") as handle:
-            head = handle.read(len(RRD_MAGIC_PREFIX))
-    except OSError as exc:
-        raise DataError(path, f"cannot read the recording ({exc.strerror or exc})") from None
-    if not head:
-        raise DataError(path, "empty file, not a Rerun recording")
-    if head != RRD_MAGIC_PREFIX:
-        raise DataError(path, "not a Rerun .rrd recording (wrong magic bytes)")
+    if not Path(path).exists():
+        raise DataError(path, "no such .rrd file")
+    path = check_magic(path, RRD_MAGIC_PREFIX, "a Rerun .rrd recording")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # a footer-less file (a killed run's) is read with a "legacy" warning
         try:

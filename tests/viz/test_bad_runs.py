@@ -51,7 +51,7 @@ PROBLEM = {
     "missing": "not a run folder or an existing .mcap file",
     "empty": "empty file",
     "truncated": "cut off before its first complete round-log record",
-    "random-bytes": "not an MCAP file",
+    "random-bytes": "not an MCAP round log",
     "wrong-kind": "no /fl/run message",
 }
 
@@ -84,7 +84,7 @@ VIEWER_COMMANDS = {
 RRD_KINDS = (*KINDS, "blueprint-only", "round-log")
 RRD_PROBLEM = {
     "missing": "no such .rrd file",
-    "empty": "empty file, not a Rerun recording",
+    "empty": "empty file, not a Rerun .rrd recording",
     "truncated": "truncated or corrupt .rrd recording",
     "random-bytes": "not a Rerun .rrd recording (wrong magic bytes)",
     "wrong-kind": "not an fltp-flower recording (application id 'someone-else')",
