@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import signal
+import sys
 from pathlib import Path
 
 import typer
@@ -61,6 +63,8 @@ def run_cmd(study: str, size: str = "small", seeds: str | None = SEEDS_OPTION,
     from fltp_flower.experiments.runner import run_study
 
     s = _study(study, size)
+    # `kill PID` (SIGTERM) ends the study like Ctrl-C: the run in progress is lost, its SuperLink stopped
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     try:
         run_study(s, size, _seeds(seeds), root, echo=lambda m: typer.echo(m))
     except RuntimeError as exc:

@@ -18,8 +18,9 @@ SIZES = ("small", "paper")
 
 # The shared part of every cell, per size (run-config keys as in pyproject's [tool.flwr.app.config]).
 BASE: dict[str, dict[str, Any]] = {
-    # chosen on a pilot with seed 7 (docs/logs/pilot-small-seed7/), never on the studies' seeds 0-2
-    "small": {"data": "synthetic:medium", "model": "hivt-64", "num-server-rounds": 12, "f1": 0.3, "f2": 1.0,
+    # chosen on pilots with seeds 7 and 0 (docs/logs/pilot-small-seed7/, pilot-small-seed0/), which the studies
+    # do not report: their seeds are 1, 2, 3
+    "small": {"data": "synthetic:medium", "model": "hivt-64", "num-server-rounds": 16, "f1": 0.3, "f2": 1.0,
               "local-epochs": 5, "batch-size": 32, "lr": 0.003, "alpha": 0.5, "val-size": 60,
               "eval-interval": 4, "record-scenes": 0},
     "paper": {"data": "synthetic:large", "model": "hivt-64", "num-server-rounds": 250, "f1": 0.1, "f2": 1.0,
@@ -73,7 +74,7 @@ class Study:
     grid: Callable[[str], list[tuple[str, dict[str, Any]]]]
     reference: str
     sizes: tuple[str, ...] = SIZES
-    seeds: dict[str, tuple[int, ...]] = field(default_factory=lambda: {"small": (0, 1, 2), "paper": (0, 1, 2)})
+    seeds: dict[str, tuple[int, ...]] = field(default_factory=lambda: {"small": (1, 2, 3), "paper": (1, 2, 3)})
 
     def reference_of(self, cell: str, names: list[str]) -> str:
         """The cell `cell` is compared with (see the class docstring)."""
