@@ -1,4 +1,4 @@
-"""`fltp experiment list | run STUDY | report STUDY` (--size small|paper, --seeds 0,1,2, --root DIR)."""
+"""`fltp experiment list | run STUDY | report STUDY` (--size small|paper, --seeds 1,2,3, --root DIR)."""
 
 from __future__ import annotations
 
