@@ -8,8 +8,9 @@ paired-t interval. A difference is "distinguishable" when that interval excludes
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
@@ -19,13 +20,17 @@ from fltp_flower.data.files import atomic_write_text
 from fltp_flower.experiments.runner import Job, jobs
 from fltp_flower.experiments.studies import Study
 
+if TYPE_CHECKING:
+    from viz.load import RunData
+
 METRICS = ("minADE", "minFDE", "MR")
 CV_PREFIX = "cv/"
 
 
-def collect(todo: list[Job]) -> pd.DataFrame:
+def collect(todo: list[Job], runs: Mapping[Path, RunData] | None = None) -> pd.DataFrame:
     """One row per cell × seed × evaluated round: cell, seed, round, every eval metric; constant velocity
-    (`cv/*`, from the round-0 evaluation) repeated on every row of its run. Missing logs are skipped."""
+    (`cv/*`, from the round-0 evaluation) repeated on every row of its run. Missing logs are skipped; `runs`
+    (log path -> `viz.load.load_run` result) saves reading a round log again."""
     from viz.load import load_run
 
     rows = []
@@ -36,12 +41,12 @@ def collect(todo: list[Job]) -> pd.DataFrame:
             for rec in pd.read_csv(job.log).to_dict("records"):
                 rows.append({"cell": job.cell.name, "seed": job.seed, "round": int(rec.pop("epoch")), **rec})
             continue
-        run = load_run(job.log)
-        ev = run.eval
+        ev = (runs[job.log] if runs and job.log in runs else load_run(job.log)).eval
         cv_cols = [c for c in ev.columns if c.startswith(CV_PREFIX)]
-        cv = ev[cv_cols].dropna(how="all").iloc[0] if cv_cols and not ev[cv_cols].dropna(how="all").empty else {}
+        cv_rows = ev[cv_cols].dropna(how="all")
+        cv = dict(cv_rows.iloc[0]) if not cv_rows.empty else {}
         for rec in ev.drop(columns=cv_cols).to_dict("records"):
-            rows.append({"cell": job.cell.name, "seed": job.seed, **rec, **dict(cv)})
+            rows.append({"cell": job.cell.name, "seed": job.seed, **rec, **cv})
     return pd.DataFrame(rows)
 
 
@@ -112,14 +117,15 @@ def write_report(study: Study, size: str, seeds: list[int] | None, root: Path) -
 
     todo = jobs(study, size, seeds, root)
     folder = root / study.name / size
-    results = collect(todo)
+    federated = [j for j in todo if j.log.exists() and not j.cell.central]
+    loaded = {j.log: load_run(j.log) for j in federated}  # each round log read once
+    results = collect(todo, loaded)
     if results.empty:
         raise FileNotFoundError(f"{folder}: no finished round logs of study {study.name!r} at size {size!r}")
     atomic_write_text(folder / "results.csv", results.to_csv(index=False))
     order = [c.name for c in study.cells(size)]
     table = summary_table(final_rows(results), lambda c: study.reference_of(c, order), order)
-    federated = [j for j in todo if j.log.exists() and not j.cell.central]
-    runs = [load_run(j.log) for j in federated]
+    runs = [loaded[j.log] for j in federated]
     save_figure(curves_figure(runs), folder / "curves.png")
     figures = ["curves.png"]
     if any(not r.selection.empty for r in runs):

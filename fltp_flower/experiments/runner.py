@@ -28,6 +28,7 @@ from fltp_flower.recording.mcap_log import read_run_log
 
 REPO = Path(__file__).resolve().parents[2]
 LOCAL_SUPERLINK_PORT = 39091  # where `flwr run` starts its local SuperLink
+FINAL_OUTPUT_WAIT_S = 300.0  # after `flwr run --stream` returns: the longest wait for the run's last outputs
 _ROUND = re.compile(r"\[ROUND (\d+)/(\d+)\]")
 
 
@@ -102,8 +103,11 @@ def run_job(job: Job, flwr_home: Path, runs: Path, progress: Callable[[str], Non
             progress(f"round {hit.group(1)}/{hit.group(2)} ({time.monotonic() - started:.0f} s)")
     proc.wait()
     new = sorted(set(runs.glob("*")) - before) if runs.exists() else []
-    # `flwr run --stream` may return before the ServerApp has written its last outputs: wait for them
-    while new and not (new[-1] / "final_model.pt").exists() and time.monotonic() - started < timeout_s:
+    # `flwr run --stream` may return before the ServerApp has written its last outputs: wait for them (not
+    # after a failed `flwr run`, and not for ever: a run whose SuperLink was ended writes nothing more)
+    deadline = time.monotonic() + FINAL_OUTPUT_WAIT_S
+    while (proc.returncode == 0 and new and not (new[-1] / "final_model.pt").exists()
+           and time.monotonic() < deadline):
         time.sleep(1.0)
     log = new[-1] / "rounds.mcap" if new else None
     if proc.returncode != 0 or log is None or not is_finished(log, rounds):
