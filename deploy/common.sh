@@ -3,6 +3,9 @@ export FLWR_TELEMETRY_ENABLED=0                       # no telemetry events to f
 export FLWR_DISABLE_UPDATE_CHECK=1                    # no update check
 export FLWR_DISABLE_RUNTIME_DEPENDENCY_INSTALLATION=1 # no `uv sync` of the app's dependencies per run
 export OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}"
+export FLWR_PRIVATE_MAX_CONCURRENT_OBJ_PULLS="${FLWR_PRIVATE_MAX_CONCURRENT_OBJ_PULLS:-16}"  # objects (arrays) moved
+export FLWR_PRIVATE_MAX_CONCURRENT_OBJ_PUSHES="${FLWR_PRIVATE_MAX_CONCURRENT_OBJ_PUSHES:-16}"  # at once; Flower: 2
+export FLWR_SUPEREXEC_TASK_POLL_INTERVAL="${FLWR_SUPEREXEC_TASK_POLL_INTERVAL:-0.1}"  # Flower's SuperExec: 1 s by default
 DEPLOY_DIR="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 # The Flower executables: from $FLWR_BIN_DIR, else the active venv / PATH.
 FLWR_BIN_DIR="${FLWR_BIN_DIR:-$(dirname "$(command -v flower-superlink || echo /nonexistent/flower-superlink)")}"

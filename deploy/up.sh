@@ -3,7 +3,7 @@
 # Flower home, TLS + SuperNode authentication by default. Tear down with deploy/down.sh -w WORKDIR.
 #
 # Usage: deploy/up.sh [-w WORKDIR] [-n N | --nodes FILE] [--port P] [--connection NAME] [--wait SECONDS]
-#                     [--no-auth] [--insecure]
+#                     [--no-auth] [--insecure] [--cold]
 #   -w WORKDIR    everything goes here (default /tmp/fltp-loopback-$USER): certs/, keys/, home-link/,
 #                 home-sn<i>/, home-cli/config.toml, logs/, pids/<name>.pid, launch/<name>.sh, superlink.addr
 #   -n N          N SuperNodes with node config 'partition-id=<i> num-partitions=<N>' (default 2)
@@ -15,13 +15,15 @@
 #   --wait S      wait up to S seconds until every SuperNode is online (default 120; 0 = do not wait)
 #   --no-auth     TLS without SuperNode authentication
 #   --insecure    no TLS, no authentication: LOCAL TESTING ONLY
+#   --cold        SuperNodes in Flower's default isolation (a fresh ClientApp process per message) instead of
+#                 the warm ClientApp process (deploy/warm_clientapp.py; see deploy/supernode.sh)
 # Run the app against it:  FLWR_HOME=WORKDIR/home-cli flwr run . fltp-loopback --stream
 # Restart one SuperNode:   setsid WORKDIR/launch/sn<i>.sh >> WORKDIR/logs/sn<i>.log 2>&1 &
 # The environment (FLTP_DATA_HOME, FLTP_RUNS_HOME, ...) is inherited by every process and saved in launch/.
 set -euo pipefail
 source "$(dirname "${BASH_SOURCE[0]}")/common.sh"
 work="/tmp/fltp-loopback-${USER:-$(id -un)}"; n=2; nodes_file=""; port=""; conn="fltp-loopback"; wait_s=120
-mode="auth"
+mode="auth"; cold=()
 while [ $# -gt 0 ]; do
   case "$1" in
     -w) work="$2"; shift 2 ;;
@@ -32,6 +34,7 @@ while [ $# -gt 0 ]; do
     --wait) wait_s="$2"; shift 2 ;;
     --no-auth) mode="tls"; shift ;;
     --insecure) mode="insecure"; shift ;;
+    --cold) cold=(--cold); shift ;;
     *) die "unknown argument '$1' (see the header of $0)" ;;
   esac
 done
@@ -99,7 +102,7 @@ cli() { FLWR_HOME="$work/home-cli" "$FLWR_BIN_DIR/flwr" "$@"; }
 
 for ((i = 0; i < ${#configs[@]}; i++)); do
   node_args=(--home "$work/home-sn$i" --superlink "$addr" "${node_tls[@]}" --port "$(free_port)"
-             --node-config "${configs[$i]}")
+             --node-config "${configs[$i]}" "${cold[@]}")
   if [ "$mode" = auth ]; then
     cli supernode register "$work/keys/sn$i.pub" "$conn" > "$work/logs/register-sn$i.log" 2>&1 \
       || die "registering $work/keys/sn$i.pub failed: $(tail -3 "$work/logs/register-sn$i.log")"

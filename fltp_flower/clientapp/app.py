@@ -8,10 +8,11 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from flwr.app import ArrayRecord, ConfigRecord, Context, Message, MetricRecord, RecordDict
+from flwr.app import ConfigRecord, Context, Message, MetricRecord, RecordDict
 from flwr.clientapp import ClientApp
 
 from fltp_flower import protocol as P
+from fltp_flower import wire
 from fltp_flower.clientapp.data import ClientData, limit_threads, load_client_data
 from fltp_flower.clientapp.faults import injectable
 from fltp_flower.config import RunConfig
@@ -26,12 +27,13 @@ app = ClientApp()
 def _setup(context: Context) -> tuple[RunConfig, ClientData]:
     limit_threads()
     cfg = RunConfig.from_flower(dict(context.run_config))
-    return cfg, load_client_data(dict(context.node_config), cfg)
+    return cfg, load_client_data(dict(context.node_config), cfg, int(context.run_id))
 
 
 def _model(data: ClientData, cfg: RunConfig, msg: Message) -> torch.nn.Module:
+    """The model with the message's weights (packed or one Array per tensor; fltp_flower.wire)."""
     model = data.family.build(dropout=cfg.dropout)
-    model.load_state_dict(msg.content["arrays"].to_torch_state_dict())
+    model.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in wire.unpack(msg.content["arrays"]).items()})
     return model.to(default_device())
 
 
@@ -92,7 +94,8 @@ def train(msg: Message, context: Context) -> Message:
                          TrainConfig(cfg.local_epochs, cfg.batch_size, cfg.lr, cfg.weight_decay), seed)
     return _reply(msg, {P.CLIENT_ID: data.client_id, P.NUM_EXAMPLES: result.num_examples,
                         P.LOSS: float(result.loss), P.DURATION: float(result.duration_s)},
-                  arrays=ArrayRecord(model.state_dict()))
+                  arrays=wire.pack_like({k: v.detach().cpu().numpy() for k, v in model.state_dict().items()},
+                                        msg.content["arrays"]))
 
 
 @app.evaluate()

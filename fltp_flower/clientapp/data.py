@@ -1,4 +1,4 @@
-"""Which scenes a ClientApp owns, loaded once per process.
+"""Which scenes a ClientApp owns, loaded once per process and run.
 
 Simulation: `node_config = {"partition-id": i, "num-partitions": C}` -> client i of the manifest built from
 the run config (the same one the ServerApp builds). Deployment: `--node-config` gives either
@@ -46,12 +46,15 @@ def _raw_features(corpus: Corpus, seq_ids: list[str]) -> tuple[np.ndarray, str]:
     return rows[list(FEATURE_NAMES)].to_numpy(np.float64), (str(rows["city"].iloc[0]) if len(rows) else "")
 
 
-def load_client_data(node_config: dict[str, Any], cfg: RunConfig) -> ClientData:
-    """The ClientData of this node (cached per process by node config and data settings)."""
-    key = (tuple(sorted(node_config.items())), cfg.data, cfg.manifest, cfg.alpha, cfg.seed, cfg.val_size, cfg.model,
-           cfg.mixture)
+def load_client_data(node_config: dict[str, Any], cfg: RunConfig, run_id: int = 0) -> ClientData:
+    """The ClientData of this node, cached in this process by run, node config and data settings. A warm process
+    (Ray actor, deploy/warm_clientapp.py) keeps it from message to message; a new run drops the others' data."""
+    key = (run_id, tuple(sorted(node_config.items())), cfg.data, cfg.manifest, cfg.alpha, cfg.seed, cfg.val_size,
+           cfg.model, cfg.mixture)
     if key in _LOADED:
         return _LOADED[key]
+    for old in [k for k in _LOADED if k[0] != run_id]:
+        del _LOADED[old]
     family = model_family(cfg.model)
     if "data-dir" in node_config:
         corpus = open_corpus(str(node_config["data-dir"]))

@@ -23,9 +23,10 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from flwr.app import Array, ArrayRecord, Context, Message, MetricRecord
+from flwr.app import Context, Message, MetricRecord
 
 from fltp_flower import protocol as P
+from fltp_flower import wire
 
 FAULTS = ("raise", "nan-weights", "inf-weights", "nan-loss", "missing-keys", "extra-keys", "bad-shape",
           "bad-dtype", "huge-update", "slow", "huge-feature-max", "nan-features", "inverted-features",
@@ -150,8 +151,8 @@ def corrupt_reply(reply: Message, fault: str) -> Message:
         if metrics is not None:
             corrupt_metrics(metrics, fault)
     elif fault not in ("raise", "slow") and "arrays" in content.array_records:
-        arrays = {k: v.numpy() for k, v in content.array_records["arrays"].items()}
-        content["arrays"] = ArrayRecord({k: Array(v) for k, v in corrupt_arrays(arrays, fault).items()})
+        sent = content.array_records["arrays"]
+        content["arrays"] = wire.pack_like(corrupt_arrays(wire.unpack(sent), fault), sent)
     return reply
 
 

@@ -69,6 +69,11 @@ SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
         "fltp.Eval",
         _obj({"round": _INT, "metrics": {"type": "object", "additionalProperties": _NUM}}),
     ),
+    "/fl/round/timing": (
+        "fltp.Timing",
+        _obj({"round": _INT, "query_s": _NUM, "select_s": _NUM, "train_s": _NUM, "aggregate_s": _NUM,
+              "eval_s": _NUM, "checkpoint_s": _NUM, "log_s": _NUM}, ["round"]),
+    ),
     "/fl/round/failures": (
         "fltp.Failures",
         _obj({"round": _INT, "phase": {"type": "string"}, "failures": {"type": "array", "items": _obj(
@@ -97,21 +102,31 @@ class RoundLog:
         if metadata:
             self._writer.add_metadata("run", {k: str(v) for k, v in metadata.items()})
         self._sequence = 0
+        self._busy_s = 0.0  # seconds spent writing (log + flush) since the last `busy_since_last()`
 
     def log(self, topic: str, message: dict[str, Any]) -> None:
         """Append one JSON message on `topic` (a key of SCHEMAS)."""
         if topic not in self._channels:
             raise KeyError(f"unknown MCAP topic {topic!r}; known: {sorted(self._channels)}")
+        start = time.perf_counter()
         now = time.time_ns()
         self._sequence += 1
         data = json.dumps(message, separators=(",", ":"), allow_nan=True).encode()
         self._writer.add_message(self._channels[topic], log_time=now, publish_time=now, sequence=self._sequence, data=data)
+        self._busy_s += time.perf_counter() - start
 
     def flush(self) -> None:
         """End the open chunk and sync it to disk (once per round)."""
+        start = time.perf_counter()
         self._writer.flush()
         self._file.flush()
         os.fsync(self._file.fileno())
+        self._busy_s += time.perf_counter() - start
+
+    def busy_since_last(self) -> float:
+        """Seconds this log spent writing and syncing since the previous call."""
+        busy, self._busy_s = self._busy_s, 0.0
+        return busy
 
     def close(self) -> None:
         if not self._file.closed:

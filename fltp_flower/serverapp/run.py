@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -97,6 +98,7 @@ def save_round(server_round: int, arrays: ArrayRecord, strategy: Any, state: Run
     with the strategy's state (atomic), and a flushed round log."""
     cfg = state.cfg
     last = server_round == cfg.num_server_rounds
+    start, eval_s = time.perf_counter(), 0.0
     if server_round == 0 or server_round % max(cfg.eval_interval, 1) == 0 or last:
         model = state.family.build(dropout=0.0)
         model.load_state_dict(arrays.to_torch_state_dict())
@@ -113,8 +115,12 @@ def save_round(server_round: int, arrays: ArrayRecord, strategy: Any, state: Run
             state.best_minfde = metrics["minFDE"]
             save_atomic({"model": model.state_dict(), "model_name": cfg.model, "round": server_round},
                         out / "best_model.pt")
+        eval_s = time.perf_counter() - start  # central evaluation, recording, best checkpoint
+    start = time.perf_counter()
     save_atomic({"round": server_round, "arrays": arrays.to_torch_state_dict(), "strategy": strategy.state_dict(),
                  "best_minFDE": state.best_minfde}, out / "checkpoint.pt")
+    timing = {**getattr(strategy, "timing", {}), "eval_s": eval_s, "checkpoint_s": time.perf_counter() - start}
+    round_log.log("/fl/round/timing", {"round": server_round, **timing, "log_s": round_log.busy_since_last()})
     round_log.flush()
 
 

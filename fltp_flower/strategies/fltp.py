@@ -17,6 +17,7 @@ from flwr.serverapp import Grid
 from flwr.serverapp.strategy import FedAvg, Result
 
 from fltp_flower import protocol as P
+from fltp_flower import wire
 from fltp_flower.data.complexity import NormConstants
 from fltp_flower.recording.mcap_log import RoundLog
 from fltp_flower.strategies import reports as R
@@ -46,6 +47,22 @@ class ClientInfo:
     public_key: str = ""  # sha256 of the SuperNode public key it registered from ("" when the grid shows none)
 
 
+def send_and_receive(grid: Grid, messages: list[Message], timeout: float | None, poll_s: float) -> list[Message]:
+    """Push `messages` and pull their replies every `poll_s` until all came or `timeout` s passed (None: no
+    limit): `Grid.send_and_receive` with our own poll interval (Flower's deployment grid sleeps 3 s per poll)."""
+    pending = set(grid.push_messages(messages))
+    end = None if timeout is None else time.monotonic() + timeout
+    replies: list[Message] = []
+    while pending:
+        got = list(grid.pull_messages(pending))
+        replies += got
+        pending -= {m.metadata.reply_to_message_id for m in got}
+        if not pending or (end is not None and time.monotonic() >= end):
+            break
+        time.sleep(poll_s)
+    return replies
+
+
 class FLTPStrategy(FedAvg):
     """Pool-then-select federated training with any `Selector` (SPEC §3–§4)."""
 
@@ -63,13 +80,18 @@ class FLTPStrategy(FedAvg):
         partition_sizes: Mapping[int, int] | None = None,
         bind_node_keys: bool = False,
         aggregation: str = "fedavg",
+        poll_interval: float = 0.1,
+        pack_arrays: bool = True,
     ) -> None:
         """`partition_sizes` (client id -> scenes of its manifest partition) when the server knows the
         federation is that manifest: describe then refuses other ids and a K_c above the size.
         `bind_node_keys` (deployment with SuperNode authentication): a client id, once registered from a
         SuperNode public key, is accepted only from that key (docs/threat-model.md).
         `aggregation`: "fedavg" (weights K_c) or "hajek" (weights K_c / π_c, π_c the probability that the
-        round's rule selects c; recorded in the round log; docs/experiments.md)."""
+        round's rule selects c; recorded in the round log; docs/experiments.md).
+        `poll_interval`: seconds between pulls of replies (Flower's deployment grid waits 3 s).
+        `pack_arrays`: send the weights as one Array per dtype (fltp_flower.wire: 3–4 message objects instead
+        of one per tensor); False for a ClientApp that reads one Array per tensor. Replies may use either form."""
         if aggregation not in AGGREGATIONS:
             raise ValueError(f"aggregation must be one of {AGGREGATIONS}, got {aggregation!r}")
         super().__init__(fraction_train=1.0, fraction_evaluate=1.0, min_available_nodes=1, min_train_nodes=1,
@@ -81,6 +103,8 @@ class FLTPStrategy(FedAvg):
         self.train_config = dict(train_config)
         self.round_log = round_log
         self.query_timeout = query_timeout
+        self.poll_interval = poll_interval
+        self.pack_arrays = pack_arrays
         self.max_update_norm = max_update_norm
         self.min_clients = min_clients
         self.wait_for_nodes_s = wait_for_nodes_s
@@ -92,8 +116,13 @@ class FLTPStrategy(FedAvg):
         self.norm: NormConstants | None = None
         self.start_round = 1  # > 1 when resuming
         self.last_rules: dict[int, str] = {}  # the latest round's selection: client id -> rule
+        self.timing: dict[str, float] = {}  # the latest round's phases in seconds (query_s, select_s, train_s, ...)
 
     # ---------------------------------------------------------------- messaging
+    def _wire(self, arrays: ArrayRecord) -> ArrayRecord:
+        """The global weights as sent: packed (one Array per dtype, fltp_flower.wire) unless pack_arrays=False."""
+        return wire.pack({k: v.numpy() for k, v in arrays.items()}) if self.pack_arrays else arrays
+
     def _ask(
         self, grid: Grid, client_nodes: Mapping[int, int], message_type: str, content: RecordDict,
         timeout: float | None, check_id: bool = True,
@@ -103,7 +132,7 @@ class FLTPStrategy(FedAvg):
         another client)."""
         ids = sorted(client_nodes)
         messages = [Message(content, dst_node_id=client_nodes[c], message_type=message_type) for c in ids]
-        replies = list(grid.send_and_receive(messages, timeout=timeout)) if messages else []
+        replies = send_and_receive(grid, messages, timeout, self.poll_interval) if messages else []
         sent = {m.metadata.message_id: c for m, c in zip(messages, ids, strict=True)}
         ok: dict[int, RecordDict] = {}
         failed: dict[int, str] = {}
@@ -252,6 +281,7 @@ class FLTPStrategy(FedAvg):
     def run_round(self, grid: Grid, server_round: int, arrays: ArrayRecord) -> ArrayRecord:
         """One round: query phase, selection, training, validated FedAvg. Returns the new global arrays (the
         previous ones when no update was usable)."""
+        self.timing = {}
         available = self.register(grid, server_round)
         if len(available) < self.min_clients:
             raise TooFewClientsError(
@@ -259,10 +289,12 @@ class FLTPStrategy(FedAvg):
         values = self.static_values()
         query = self.selector.query(available, values, server_round, self.rng)
         if query is not None:
-            content = RecordDict({"arrays": arrays, "config": ConfigRecord(
+            content = RecordDict({"arrays": self._wire(arrays), "config": ConfigRecord(
                 {P.KEYS: ",".join(query.keys), P.SERVER_ROUND: server_round})})
             nodes = {c: self.clients[c].node_id for c in query.clients}
+            start = time.perf_counter()
             ok, failed = self._ask(grid, nodes, P.VALUES, content, self.query_timeout)
+            self.timing["query_s"] = time.perf_counter() - start
             for cid, rec in sorted(ok.items()):
                 try:
                     got = R.values_reply(rec["metrics"], query.keys, self.clients[cid].num_examples)
@@ -272,12 +304,14 @@ class FLTPStrategy(FedAvg):
                 for key, value in got.items():
                     values.setdefault(key, {})[cid] = value
             self._record_failures(server_round, "query", failed)
+        start = time.perf_counter()
         selection = self.selector.select(available, values, server_round, self.rng)
         pi, how = None, ""
         if self.aggregation == "hajek":  # replayed with a generator of its own: self.rng is not touched
             pi, how = inclusion(self.selector, selection, available, values, server_round,
                                 seed=self.seed * 1_000_003 + server_round)
         self._record_decision(server_round, available, query.clients if query else (), values, selection, pi, how)
+        self.timing["select_s"] = time.perf_counter() - start
         return self._train(grid, server_round, arrays, list(selection.clients), pi)
 
     def _record_decision(self, server_round: int, available: list[int], queried: Iterable[int],
@@ -307,9 +341,12 @@ class FLTPStrategy(FedAvg):
                pi: Mapping[int, float] | None = None) -> ArrayRecord:
         """Train `selected`, validate their updates, aggregate: weights K_c, or K_c / π_c with `pi` (Hájek)."""
         cfg = ConfigRecord({**self.train_config, P.SERVER_ROUND: server_round, P.SEED: self.seed})
-        content = RecordDict({"arrays": arrays, "config": cfg})
+        content = RecordDict({"arrays": self._wire(arrays), "config": cfg})
         nodes = {c: self.clients[c].node_id for c in selected}
+        start = time.perf_counter()
         ok, failed = self._ask(grid, nodes, P.TRAIN, content, self.query_timeout)
+        self.timing["train_s"] = time.perf_counter() - start
+        start = time.perf_counter()
         reference = {k: v.numpy() for k, v in arrays.items()}
         updates, counts, results, trained = [], [], [], []
         for cid, rec in sorted(ok.items()):
@@ -328,9 +365,12 @@ class FLTPStrategy(FedAvg):
                                              NUM_EXAMPLES: {r["id"]: float(r["num_examples"]) for r in results}})
         if not updates:
             log(WARNING, "round %d: no usable update; the global model is kept", server_round)
+            self.timing["aggregate_s"] = time.perf_counter() - start
             return arrays
         weights = counts if pi is None else hajek_weights(counts, [pi[c] for c in trained])
-        return ArrayRecord({k: Array(v) for k, v in fedavg(updates, weights, reference).items()})
+        new = ArrayRecord({k: Array(v) for k, v in fedavg(updates, weights, reference).items()})
+        self.timing["aggregate_s"] = time.perf_counter() - start  # validation, the train record, FedAvg
+        return new
 
     # --------------------------------------------------------------- the loop
     def start(  # type: ignore[override]
@@ -379,5 +419,8 @@ def _check_train_reply(
         scalars = R.train_metrics(rec["metrics"], num_examples)
     except R.ReportError as exc:
         return str(exc), {}, none
-    update = {k: v.numpy() for k, v in rec["arrays"].items()}
+    try:
+        update = wire.unpack(rec["arrays"])
+    except wire.WireError as exc:
+        return str(exc), {}, none
     return validate_update(update, reference, max_norm), update, scalars

@@ -1,5 +1,6 @@
-"""Runs the real app with `flwr run` (local SuperLink, simulation engine) in an isolated Flower home, and
-stops the SuperLink it started, by PID, afterwards."""
+"""Runs the real app with `flwr run` (local SuperLink, simulation engine) in an isolated Flower home, on free
+ports of its own (so a study or `make run` on the default 39091 does not get in the way), and stops the
+SuperLink it started, by PID, afterwards."""
 
 from __future__ import annotations
 
@@ -21,12 +22,12 @@ from fltp_flower.flower_processes import (
 )
 
 REPO = Path(__file__).resolve().parents[2]
-LOCAL_SUPERLINK_PORT = 39091
 
 
-def _port_open(port: int) -> bool:
+def _free_port() -> int:
     with socket.socket() as s:
-        return s.connect_ex(("127.0.0.1", port)) == 0
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
 
 
 class FlowerRunner:
@@ -36,7 +37,10 @@ class FlowerRunner:
         self.flwr_home = root / "flwr-home"
         self.runs_home = root / "runs"
         self.env = {**os.environ, **QUIET_FLOWER_ENV, "FLWR_HOME": str(self.flwr_home),
-                    "FLTP_DATA_HOME": str(data_home), "FLTP_RUNS_HOME": str(self.runs_home), "OMP_NUM_THREADS": "1"}
+                    "FLTP_DATA_HOME": str(data_home), "FLTP_RUNS_HOME": str(self.runs_home), "OMP_NUM_THREADS": "1",
+                    # the local SuperLink `flwr run` starts: its HTTP and control ports (Flower 1.42 reads these)
+                    "FLWR_LOCAL_SUPERLINK_HTTP_API_PORT": str(_free_port()),
+                    "FLWR_LOCAL_CONTROL_API_PORT": str(_free_port())}
 
     def command(self, num_supernodes: int, **run_config: object) -> list[str]:
         return [str(Path(sys.executable).parent / "flwr"), "run", str(REPO), "--stream",
@@ -77,9 +81,6 @@ class FlowerRunner:
 
 @pytest.fixture(scope="session")
 def flower(tmp_path_factory: pytest.TempPathFactory) -> Iterator[FlowerRunner]:
-    if _port_open(LOCAL_SUPERLINK_PORT):
-        pytest.fail(f"a local SuperLink already listens on 127.0.0.1:{LOCAL_SUPERLINK_PORT}; stop it first "
-                    "(these tests start and stop their own)")
     root = tmp_path_factory.mktemp("flower")
     runner = FlowerRunner(root, root / "data")
     try:

@@ -32,6 +32,13 @@ def test_fltp_dr_selects_by_complexity_then_loss(flower) -> None:
     top_kappa = max(clients, key=lambda c: (clients[c]["kappa_mean"], -c))
     candidates, selection = _by_round(log, "/fl/round/candidates"), _by_round(log, "/fl/round/selection")
     train = _by_round(log, "/fl/round/train")
+    # each round ends with its phase times; the server's share is small next to the clients' exchanges
+    timing = _by_round(log, "/fl/round/timing")
+    assert sorted(timing) == [0, 1, 2]
+    for r in (1, 2):
+        t = timing[r]
+        assert all(t[k] >= 0 for k in ("query_s", "select_s", "train_s", "aggregate_s", "eval_s", "checkpoint_s", "log_s"))
+        assert t["train_s"] > t["select_s"] and t["query_s"] > 0
     for r in (1, 2):
         rules = {x["id"]: x["rule"] for x in selection[r]["rules"]}
         assert len(rules) == 2 and rules[top_kappa] == "top-complexity"

@@ -18,6 +18,7 @@ from flwr.app import Array, ArrayRecord, ConfigRecord, Context, Message, MetricR
 from flwr.clientapp import ClientApp
 
 from fltp_flower import protocol as P
+from fltp_flower import wire
 from fltp_flower.data.complexity import NormConstants, complexity
 
 DIM = 4
@@ -42,7 +43,8 @@ def initial_arrays() -> ArrayRecord:
 
 
 def unpack(arrays: ArrayRecord) -> tuple[np.ndarray, float]:
-    return arrays["w"].numpy().astype(np.float64), float(arrays["b"].numpy()[0])
+    state = wire.unpack(arrays)  # the strategies send the weights packed (one Array per dtype)
+    return state["w"].astype(np.float64), float(state["b"][0])
 
 
 def mse(w: np.ndarray, b: float, x: np.ndarray, y: np.ndarray) -> float:
@@ -124,6 +126,6 @@ def train(msg: Message, context: Context) -> Message:
     x, y = client_data(cid)
     cfg = msg.content["config"]
     w, b = local_train(*unpack(msg.content["arrays"]), x, y, float(cfg["lr"]), int(cfg["local-epochs"]))
-    arrays = ArrayRecord({"w": Array(w.astype(np.float32)), "b": Array(np.array([b], np.float32))})
+    arrays = wire.pack_like({"w": w.astype(np.float32), "b": np.array([b], np.float32)}, msg.content["arrays"])
     return _reply(msg, {P.CLIENT_ID: cid, P.NUM_EXAMPLES: len(x), P.LOSS: mse(w, b, x, y),
                         P.DURATION: time.monotonic() - start}, arrays=arrays)
