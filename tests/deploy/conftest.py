@@ -19,6 +19,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
+from support.processes import descendants
 
 from fltp_flower.flower_processes import QUIET_FLOWER_ENV, run_config_arg
 
@@ -41,24 +42,6 @@ def _kill_group(pid: int, sig: int) -> None:
             os.kill(pid, sig)
     except (ProcessLookupError, PermissionError):
         pass
-
-
-def _descendants(pid: int) -> set[int]:
-    """All processes below `pid` now (read /proc before any signal: orphans are reparented)."""
-    children: dict[int, list[int]] = {}
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-            children.setdefault(int(fields[1]), []).append(int(stat.parent.name))
-        except (OSError, IndexError, ValueError):
-            continue
-    out, stack = set(), [pid]
-    while stack:
-        for child in children.get(stack.pop(), []):
-            if child not in out:
-                out.add(child)
-                stack.append(child)
-    return out
 
 
 def _is_flower(pid: int) -> bool:
@@ -114,7 +97,7 @@ class Loopback:
         self._remember_pids()
         for pid in list(self.seen_pids) + [p.pid for p in self.extra]:
             if _is_flower(pid):
-                self.seen_pids |= {d for d in _descendants(pid) if _is_flower(d)}
+                self.seen_pids |= {d for d in descendants(pid) if _is_flower(d)}
         subprocess.run([str(DEPLOY / "down.sh"), "-w", str(self.work), "--timeout", "10"], check=False,
                        env=self.env, capture_output=True, text=True, timeout=120)
         for proc in self.extra:

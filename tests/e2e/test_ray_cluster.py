@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 import pytest
+from support.processes import descendants
 
 from fltp_flower.flower_processes import QUIET_FLOWER_ENV, run_config_arg, stop_processes_with_home
 from fltp_flower.recording.mcap_log import read_log
@@ -32,27 +33,6 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
-
-
-def _children() -> dict[int, list[int]]:
-    out: dict[int, list[int]] = {}
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            ppid = int(stat.read_text().rsplit(")", 1)[1].split()[1])
-        except (OSError, IndexError, ValueError):
-            continue
-        out.setdefault(ppid, []).append(int(stat.parent.name))
-    return out
-
-
-def _descendants(pid: int) -> set[int]:
-    children, out, stack = _children(), set(), [pid]
-    while stack:
-        for child in children.get(stack.pop(), []):
-            if child not in out:
-                out.add(child)
-                stack.append(child)
-    return out
 
 
 def _cmdline(pid: int) -> str:
@@ -71,7 +51,7 @@ def _alive_nodes(address: str, env: dict[str, str]) -> int:
 
 def _stop(proc: subprocess.Popen) -> None:
     """SIGTERM the node's process group and every process below it, then SIGKILL what is left."""
-    pids = {proc.pid} | _descendants(proc.pid)
+    pids = {proc.pid} | descendants(proc.pid)
     for sig in (signal.SIGTERM, signal.SIGKILL):
         for pid in pids:
             try:
@@ -120,7 +100,7 @@ def test_simulation_runs_on_a_two_node_ray_cluster(tmp_path: Path) -> None:
         def watch() -> None:
             while not done.wait(0.5):
                 for name, proc in zip(("head", "worker"), nodes, strict=True):
-                    seen[name] |= {p for p in _descendants(proc.pid) if "ClientAppActor" in _cmdline(p)}
+                    seen[name] |= {p for p in descendants(proc.pid) if "ClientAppActor" in _cmdline(p)}
 
         watcher = threading.Thread(target=watch, daemon=True)
         watcher.start()

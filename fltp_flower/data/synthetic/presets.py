@@ -24,6 +24,7 @@ PRESETS: dict[str, Preset] = {
     "tiny": Preset("tiny", train_per_city=40, val_per_city=20, scenes_per_chunk=40),
     "default": Preset("default", train_per_city=200, val_per_city=60, scenes_per_chunk=200),  # `flwr run .`
     "medium": Preset("medium", train_per_city=600, val_per_city=150, scenes_per_chunk=300),
+    "scale": Preset("scale", train_per_city=1_500, val_per_city=60, scenes_per_chunk=300),  # C = 1,000 clients
     "large": Preset("large", train_per_city=10_000, val_per_city=2_000, scenes_per_chunk=500),
 }
 

@@ -1,0 +1,182 @@
+"""How server time and memory grow with the number of simulated clients C (issue 12's scale table).
+
+    python benchmarks/bench_scale.py [--clients 10,100,1000] [--strategies fltp-dr,fltp] [--rounds 2]
+                                     [--staleness 0] [--data synthetic:scale] [--work DIR]
+
+Each (C, strategy, max-staleness) is one real `flwr run` in the simulation engine (C SuperNodes, 1 CPU each,
+IID partition of `--data`, f1 = 0.1 so k1 = C/10 and FLTP-DR's ν = ⌊k1/2⌋, E = 1, HiVT-64, no central evaluation after round 0 except
+the last round) on free local SuperLink ports. While it runs, the peak resident memory (VmHWM) of every process
+under its Flower home is sampled. Printed per run, over rounds 1..R (the round log's /fl/round/timing):
+  round s        mean wall time of a round (deploy/round_latency.py: from the round log's log times)
+  server s (%)   selection + aggregation + evaluation + checkpoint + round log, and its share of the round
+  query s (%)    the values exchange (FLTP-DR: every client's loss) and its share
+  queried        clients asked per round
+  peak MB        the simulation process (ServerApp + Flower's engine), the largest and the sum of the ClientApp
+                 actors, the SuperLink
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections import defaultdict
+from pathlib import Path
+from typing import Self
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path[:0] = [str(REPO), str(REPO / "deploy")]
+
+from round_latency import round_latency
+
+from fltp_flower.flower_processes import (
+    QUIET_FLOWER_ENV,
+    processes_with_home,
+    run_config_arg,
+    stop_processes_with_home,
+)
+from fltp_flower.recording.mcap_log import read_log
+from fltp_flower.strategies.selectors.base import num_selected
+
+BIN = Path(sys.executable).parent
+F1 = 0.1
+SERVER_KEYS = ("select_s", "aggregate_s", "eval_s", "checkpoint_s", "log_s")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _role(pid: int) -> str:
+    try:
+        cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+    except OSError:
+        return "gone"
+    for key, role in (("ClientAppActor", "actor"), ("flower-superlink", "superlink"),
+                      ("flwr-simulation", "simulation"), ("raylet", "ray"), ("gcs_server", "ray")):
+        if key in cmd:
+            return role
+    return "other"
+
+
+def _peak_kb(pid: int) -> int:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1])
+    except OSError:
+        pass
+    return 0
+
+
+class MemorySampler:
+    """Peak RSS (kB) per process of one Flower home, sampled every `every` s until stopped."""
+
+    def __init__(self, home: Path, every: float = 0.5) -> None:
+        self.home, self.every = home, every
+        self.peak: dict[int, tuple[str, int]] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.every):
+            for pid in processes_with_home(self.home):
+                kb = _peak_kb(pid)
+                role = _role(pid)
+                if kb and role != "gone":
+                    self.peak[pid] = (role, max(kb, self.peak.get(pid, ("", 0))[1]))
+
+    def __enter__(self) -> Self:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(timeout=10)
+
+    def by_role(self) -> dict[str, list[int]]:
+        out: dict[str, list[int]] = defaultdict(list)
+        for role, kb in self.peak.values():
+            out[role].append(kb)
+        return out
+
+
+def run_one(work: Path, data: str, clients: int, strategy: str, rounds: int, staleness: int) -> dict:
+    name = f"c{clients}-{strategy}-s{staleness}"
+    home, out = work / f"home-{name}", work / f"runs-{name}"
+    nu = num_selected(F1, clients) // 2  # ν = ⌊k1/2⌋: half by complexity, the rest by the loss query
+    cfg = {"data": data, "alpha": 0.0, "strategy": strategy, "f1": F1, "nu": nu,
+           "local-epochs": 1, "batch-size": 32, "num-server-rounds": rounds, "eval-interval": rounds,
+           "val-size": 60, "record-scenes": 0, "max-staleness": staleness, "round-timeout": 3600.0,
+           "output-dir": str(out)}
+    env = {**os.environ, **QUIET_FLOWER_ENV, "FLWR_HOME": str(home), "OMP_NUM_THREADS": "1",
+           "FLWR_LOCAL_SUPERLINK_HTTP_API_PORT": str(_free_port()), "FLWR_LOCAL_CONTROL_API_PORT": str(_free_port()),
+           "PATH": f"{BIN}:{os.environ.get('PATH', '')}"}
+    cmd = [str(BIN / "flwr"), "run", str(REPO), "--stream", "--run-config", run_config_arg(cfg),
+           "--federation-config", f"num-supernodes={clients} client-resources-num-cpus=1"]
+    t0 = time.monotonic()
+    try:
+        with MemorySampler(home) as mem:
+            subprocess.run(cmd, env=env, check=True, stdout=subprocess.DEVNULL, timeout=6 * 3600)
+            deadline = time.monotonic() + 300
+            while time.monotonic() < deadline and not list(out.glob("*/final_model.pt")):
+                time.sleep(1)
+    finally:
+        stop_processes_with_home(home)
+    log_path = next(out.glob("*/rounds.mcap"))
+    log = read_log(log_path)
+    timing = {m["round"]: m for m in log["/fl/round/timing"] if m["round"] > 0}
+    queried = [len(m["queried"]) for m in log["/fl/round/candidates"] if m["round"] > 0]
+    rows = list(timing.values())
+    server = sum(sum(t.get(k, 0.0) for k in SERVER_KEYS) for t in rows) / len(rows)
+    query = sum(t.get("query_s", 0.0) for t in rows) / len(rows)
+    total = float(round_latency(log_path)["mean_total_s"])  # from the log times: everything in the round
+    roles = mem.by_role()
+    mb = {r: [kb / 1024 for kb in v] for r, v in roles.items()}
+    return {"name": name, "clients": clients, "strategy": strategy, "staleness": staleness, "round_s": total,
+            "server_s": server, "query_s": query, "queried": sum(queried) / max(len(queried), 1),
+            "sim_mb": max(mb.get("simulation", [0])), "actor_max_mb": max(mb.get("actor", [0])),
+            "actors_mb": sum(mb.get("actor", [0])), "superlink_mb": max(mb.get("superlink", [0])),
+            "wall_s": time.monotonic() - t0, "log": str(log_path)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--clients", default="10,100,1000")
+    parser.add_argument("--strategies", default="fltp-dr,fltp")
+    parser.add_argument("--rounds", type=int, default=2)
+    parser.add_argument("--staleness", default="0", help="max-staleness values for fltp-dr, e.g. 0,3")
+    parser.add_argument("--data", default="synthetic:scale")
+    parser.add_argument("--work", type=Path, default=None)
+    args = parser.parse_args()
+    work = args.work or Path(tempfile.mkdtemp(prefix="fltp-scale-"))
+    work.mkdir(parents=True, exist_ok=True)
+    runs = []
+    for clients in (int(c) for c in args.clients.split(",")):
+        for strategy in args.strategies.split(","):
+            for staleness in ([int(s) for s in args.staleness.split(",")] if strategy == "fltp-dr" else [0]):
+                runs.append(run_one(work, args.data, clients, strategy, args.rounds, staleness))
+                r = runs[-1]
+                print(f"[scale] {r['name']}: round {r['round_s']:.1f} s, server {r['server_s']:.2f} s, "
+                      f"wall {r['wall_s']:.0f} s", flush=True)
+    print(f"\n{args.data}, IID, f1 = 0.1, E = 1, HiVT-64, rounds 1..{args.rounds}; scratch {work}")
+    print(f"{'C':>6} {'strategy':<9}{'stale':>6}{'round s':>9}{'server s':>10}{'(%)':>7}{'query s':>9}{'(%)':>7}"
+          f"{'queried':>9}{'sim MB':>8}{'actor MB':>10}{'actors MB':>11}{'link MB':>9}")
+    for r in runs:
+        print(f"{r['clients']:>6} {r['strategy']:<9}{r['staleness']:>6}{r['round_s']:>9.1f}{r['server_s']:>10.2f}"
+              f"{100 * r['server_s'] / r['round_s']:>6.1f}%{r['query_s']:>9.1f}{100 * r['query_s'] / r['round_s']:>6.1f}%"
+              f"{r['queried']:>9.0f}{r['sim_mb']:>8.0f}{r['actor_max_mb']:>10.0f}{r['actors_mb']:>11.0f}"
+              f"{r['superlink_mb']:>9.0f}")
+    for r in runs:
+        print(f"{r['name']}: {r['log']}")
+
+
+if __name__ == "__main__":
+    main()
