@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -130,21 +131,34 @@ def run_one(work: Path, data: str, clients: int, strategy: str, rounds: int, sta
                 time.sleep(1)
     finally:
         stop_processes_with_home(home)
-    log_path = next(out.glob("*/rounds.mcap"))
+    return {"name": name, "clients": clients, "strategy": strategy, "staleness": staleness,
+            **figures(next(out.glob("*/rounds.mcap")), mem.by_role()), "wall_s": time.monotonic() - t0}
+
+
+def figures(log_path: Path, roles: dict[str, list[int]] | None = None) -> dict:
+    """The row of one run from its round log (and the peak kB per process role, when sampled)."""
     log = read_log(log_path)
-    timing = {m["round"]: m for m in log["/fl/round/timing"] if m["round"] > 0}
+    rows = [m for m in log["/fl/round/timing"] if m["round"] > 0]
     queried = [len(m["queried"]) for m in log["/fl/round/candidates"] if m["round"] > 0]
-    rows = list(timing.values())
     server = sum(sum(t.get(k, 0.0) for k in SERVER_KEYS) for t in rows) / len(rows)
     query = sum(t.get("query_s", 0.0) for t in rows) / len(rows)
-    total = float(round_latency(log_path)["mean_total_s"])  # from the log times: everything in the round
-    roles = mem.by_role()
-    mb = {r: [kb / 1024 for kb in v] for r, v in roles.items()}
-    return {"name": name, "clients": clients, "strategy": strategy, "staleness": staleness, "round_s": total,
-            "server_s": server, "query_s": query, "queried": sum(queried) / max(len(queried), 1),
+    latency = round_latency(log_path)  # from the log times: everything in the round
+    mb = {r: [kb / 1024 for kb in v] for r, v in (roles or {}).items()}
+    return {"round_s": float(latency["mean_total_s"]), "setup_s": float(latency["setup_s"]), "server_s": server,
+            "query_s": query, "queried": sum(queried) / max(len(queried), 1),
             "sim_mb": max(mb.get("simulation", [0])), "actor_max_mb": max(mb.get("actor", [0])),
-            "actors_mb": sum(mb.get("actor", [0])), "superlink_mb": max(mb.get("superlink", [0])),
-            "wall_s": time.monotonic() - t0, "log": str(log_path)}
+            "actors_mb": sum(mb.get("actor", [0])), "superlink_mb": max(mb.get("superlink", [0])), "log": str(log_path)}
+
+
+HEADER = (f"{'C':>6} {'strategy':<9}{'stale':>6}{'setup s':>9}{'round s':>9}{'server s':>10}{'(%)':>7}{'query s':>9}"
+          f"{'(%)':>7}{'queried':>9}{'sim MB':>8}{'actor MB':>10}{'actors MB':>11}{'link MB':>9}")
+
+
+def row(r: dict) -> str:
+    return (f"{r['clients']:>6} {r['strategy']:<9}{r['staleness']:>6}{r['setup_s']:>9.1f}{r['round_s']:>9.1f}"
+            f"{r['server_s']:>10.2f}{100 * r['server_s'] / r['round_s']:>6.1f}%{r['query_s']:>9.1f}"
+            f"{100 * r['query_s'] / r['round_s']:>6.1f}%{r['queried']:>9.0f}{r['sim_mb']:>8.0f}{r['actor_max_mb']:>10.0f}"
+            f"{r['actors_mb']:>11.0f}{r['superlink_mb']:>9.0f}")
 
 
 def main() -> None:
@@ -158,24 +172,14 @@ def main() -> None:
     args = parser.parse_args()
     work = args.work or Path(tempfile.mkdtemp(prefix="fltp-scale-"))
     work.mkdir(parents=True, exist_ok=True)
-    runs = []
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # so `finally` stops the run's processes
+    print(f"{args.data}, IID, f1 = {F1}, E = 1, HiVT-64, rounds 1..{args.rounds}; scratch {work}")
+    print(HEADER, flush=True)
     for clients in (int(c) for c in args.clients.split(",")):
         for strategy in args.strategies.split(","):
             for staleness in ([int(s) for s in args.staleness.split(",")] if strategy == "fltp-dr" else [0]):
-                runs.append(run_one(work, args.data, clients, strategy, args.rounds, staleness))
-                r = runs[-1]
-                print(f"[scale] {r['name']}: round {r['round_s']:.1f} s, server {r['server_s']:.2f} s, "
-                      f"wall {r['wall_s']:.0f} s", flush=True)
-    print(f"\n{args.data}, IID, f1 = 0.1, E = 1, HiVT-64, rounds 1..{args.rounds}; scratch {work}")
-    print(f"{'C':>6} {'strategy':<9}{'stale':>6}{'round s':>9}{'server s':>10}{'(%)':>7}{'query s':>9}{'(%)':>7}"
-          f"{'queried':>9}{'sim MB':>8}{'actor MB':>10}{'actors MB':>11}{'link MB':>9}")
-    for r in runs:
-        print(f"{r['clients']:>6} {r['strategy']:<9}{r['staleness']:>6}{r['round_s']:>9.1f}{r['server_s']:>10.2f}"
-              f"{100 * r['server_s'] / r['round_s']:>6.1f}%{r['query_s']:>9.1f}{100 * r['query_s'] / r['round_s']:>6.1f}%"
-              f"{r['queried']:>9.0f}{r['sim_mb']:>8.0f}{r['actor_max_mb']:>10.0f}{r['actors_mb']:>11.0f}"
-              f"{r['superlink_mb']:>9.0f}")
-    for r in runs:
-        print(f"{r['name']}: {r['log']}")
+                r = run_one(work, args.data, clients, strategy, args.rounds, staleness)
+                print(row(r), f"  (wall {r['wall_s']:.0f} s; {r['log']})", flush=True)
 
 
 if __name__ == "__main__":

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -107,6 +108,7 @@ def main() -> None:
     modes = [m for m in args.modes.split(",") if m]
     if unknown := set(modes) - {"sim", "warm", "cold"}:
         parser.error(f"unknown mode(s) {sorted(unknown)}")
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # so `finally` stops what a mode started
     work = args.work or Path(tempfile.mkdtemp(prefix="fltp-deploy-vs-sim-"))
     work.mkdir(parents=True, exist_ok=True)
     print(f"work: FLTP-DR, synthetic:tiny, {args.nodes} clients, f1=1, HiVT-64, E={EPOCHS}, {args.rounds} rounds; "
