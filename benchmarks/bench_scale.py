@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -37,6 +36,7 @@ from round_latency import round_latency
 
 from fltp_flower.flower_processes import (
     QUIET_FLOWER_ENV,
+    own_local_superlink_env,
     processes_with_home,
     run_config_arg,
     stop_processes_with_home,
@@ -48,11 +48,6 @@ BIN = Path(sys.executable).parent
 F1 = 0.1
 SERVER_KEYS = ("select_s", "aggregate_s", "eval_s", "checkpoint_s", "log_s")
 
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _role(pid: int) -> str:
@@ -118,7 +113,7 @@ def run_one(work: Path, data: str, clients: int, strategy: str, rounds: int, sta
            "val-size": 60, "record-scenes": 0, "max-staleness": staleness, "round-timeout": 3600.0,
            "output-dir": str(out)}
     env = {**os.environ, **QUIET_FLOWER_ENV, "FLWR_HOME": str(home), "OMP_NUM_THREADS": "1",
-           "FLWR_LOCAL_SUPERLINK_HTTP_API_PORT": str(_free_port()), "FLWR_LOCAL_CONTROL_API_PORT": str(_free_port()),
+           **own_local_superlink_env(),
            "PATH": f"{BIN}:{os.environ.get('PATH', '')}"}
     cmd = [str(BIN / "flwr"), "run", str(REPO), "--stream", "--run-config", run_config_arg(cfg),
            "--federation-config", f"num-supernodes={clients} client-resources-num-cpus=1"]

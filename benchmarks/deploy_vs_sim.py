@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -31,29 +30,26 @@ sys.path[:0] = [str(REPO), str(REPO / "deploy")]
 
 from round_latency import round_latency
 
-from fltp_flower.flower_processes import QUIET_FLOWER_ENV, run_config_arg, stop_processes_with_home
+from fltp_flower.flower_processes import (
+    QUIET_FLOWER_ENV,
+    own_local_superlink_env,
+    run_config_arg,
+    stop_processes_with_home,
+)
 
 BIN = Path(sys.executable).parent
 
 
-EPOCHS = 1  # local epochs (--local-epochs)
-
-
-def work_config(rounds: int, out: Path) -> dict[str, object]:
+def work_config(rounds: int, epochs: int, out: Path) -> dict[str, object]:
     return {"strategy": "fltp-dr", "data": "synthetic:tiny", "model": "hivt-64", "val-size": 18, "batch-size": 16,
             "num-server-rounds": rounds, "f1": 1.0, "nu": 1, "round-timeout": 900.0, "record-scenes": 0,
-            "local-epochs": EPOCHS, "output-dir": str(out)}
+            "local-epochs": epochs, "output-dir": str(out)}
 
 
 def _env(home: Path) -> dict[str, str]:
     return {**os.environ, **QUIET_FLOWER_ENV, "FLWR_HOME": str(home), "OMP_NUM_THREADS": "1",
             "FLWR_BIN_DIR": str(BIN), "PATH": f"{BIN}:{os.environ.get('PATH', '')}"}
 
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _log(out: Path) -> Path:
@@ -63,12 +59,12 @@ def _log(out: Path) -> Path:
     return logs[-1]
 
 
-def run_sim(work: Path, rounds: int, nodes: int) -> Path:
+def run_sim(work: Path, rounds: int, epochs: int, nodes: int) -> Path:
     home, out = work / "sim-home", work / "runs-sim"
-    cmd = [str(BIN / "flwr"), "run", str(REPO), "--stream", "--run-config", run_config_arg(work_config(rounds, out)),
+    cmd = [str(BIN / "flwr"), "run", str(REPO), "--stream",
+           "--run-config", run_config_arg(work_config(rounds, epochs, out)),
            "--federation-config", f"num-supernodes={nodes} client-resources-num-cpus=1"]
-    env = {**_env(home), "FLWR_LOCAL_SUPERLINK_HTTP_API_PORT": str(_free_port()),  # a local SuperLink of its own
-           "FLWR_LOCAL_CONTROL_API_PORT": str(_free_port())}
+    env = {**_env(home), **own_local_superlink_env()}  # a local SuperLink of its own
     try:
         subprocess.run(cmd, env=env, check=True, stdout=subprocess.DEVNULL, timeout=3600)
     finally:
@@ -76,7 +72,7 @@ def run_sim(work: Path, rounds: int, nodes: int) -> Path:
     return _log(out)
 
 
-def run_deployed(work: Path, rounds: int, nodes: int, cold: bool) -> Path:
+def run_deployed(work: Path, rounds: int, epochs: int, nodes: int, cold: bool) -> Path:
     name = "cold" if cold else "warm"
     dep, out = work / f"deploy-{name}", work / f"runs-{name}"
     env = _env(dep / "home-cli")
@@ -84,7 +80,7 @@ def run_deployed(work: Path, rounds: int, nodes: int, cold: bool) -> Path:
     try:
         subprocess.run(up, env=env, check=True, stdout=subprocess.DEVNULL, timeout=600)
         cmd = [str(BIN / "flwr"), "run", str(REPO), "fltp-loopback", "--stream", "--run-config",
-               run_config_arg(work_config(rounds, out))]
+               run_config_arg(work_config(rounds, epochs, out))]
         subprocess.run(cmd, env=env, check=True, stdout=subprocess.DEVNULL, timeout=3600)
         deadline = time.monotonic() + 120  # the ServerApp writes its last outputs after the stream ends
         while time.monotonic() < deadline and not list(out.glob("*/final_model.pt")):
@@ -103,21 +99,19 @@ def main() -> None:
     parser.add_argument("--local-epochs", type=int, default=1, help="E: more local work per round")
     parser.add_argument("--work", type=Path, default=None, help="scratch folder (default: a temporary one)")
     args = parser.parse_args()
-    global EPOCHS
-    EPOCHS = args.local_epochs
     modes = [m for m in args.modes.split(",") if m]
     if unknown := set(modes) - {"sim", "warm", "cold"}:
         parser.error(f"unknown mode(s) {sorted(unknown)}")
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # so `finally` stops what a mode started
     work = args.work or Path(tempfile.mkdtemp(prefix="fltp-deploy-vs-sim-"))
     work.mkdir(parents=True, exist_ok=True)
-    print(f"work: FLTP-DR, synthetic:tiny, {args.nodes} clients, f1=1, HiVT-64, E={EPOCHS}, {args.rounds} rounds; "
-          f"scratch {work}")
+    print(f"work: FLTP-DR, synthetic:tiny, {args.nodes} clients, f1=1, HiVT-64, E={args.local_epochs}, "
+          f"{args.rounds} rounds; scratch {work}")
     figures: dict[str, dict] = {}
     for mode in modes:
         t0 = time.monotonic()
-        log = run_sim(work, args.rounds, args.nodes) if mode == "sim" else \
-            run_deployed(work, args.rounds, args.nodes, cold=mode == "cold")
+        log = run_sim(work, args.rounds, args.local_epochs, args.nodes) if mode == "sim" else \
+            run_deployed(work, args.rounds, args.local_epochs, args.nodes, cold=mode == "cold")
         figures[mode] = {**round_latency(log), "wall_s": time.monotonic() - t0, "log": str(log)}
     print(f"{'mode':<6}{'setup s':>9}{'query s':>9}{'train s':>9}{'round s':>9}{'vs sim':>8}{'whole run s':>13}")
     for mode, f in figures.items():

@@ -92,8 +92,7 @@ class Worker:
 
     def __init__(self, address: str) -> None:
         self.address = address
-        self.installed: set[str] = set()
-        self.apps: dict[str, ClientApp] = {}
+        self.apps: dict[str, ClientApp] = {}  # FAB hash -> its ClientApp (installed and loaded once)
         self.load = get_load_client_app_fn(default_app_ref="", app_path=None, multi_app=True)
         self.tasks = 0
 
@@ -113,10 +112,8 @@ class Worker:
             self.tasks += 1
             log(INFO, "[warm-clientapp] pid %d: task %d of this process, run %d, %s message", os.getpid(), self.tasks,
                 run.run_id, message.metadata.message_type)
-            if fab.hash_str not in self.installed:
-                install_from_fab(fab.content, skip_prompt=True)
-                self.installed.add(fab.hash_str)
             if fab.hash_str not in self.apps:
+                install_from_fab(fab.content, skip_prompt=True)
                 self.apps[fab.hash_str] = self.load(run.fab_id, run.fab_version, fab.hash_str)
             t.append(time.perf_counter())
             reply = self.apps[fab.hash_str](message=message, context=context)

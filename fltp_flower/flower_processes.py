@@ -1,11 +1,13 @@
 """Starting and ending local Flower processes from scripts and tests: a quiet environment and log, `--run-config`
-text, and the processes that belong to one `FLWR_HOME` (found by their environment, ended by PID)."""
+text, a local SuperLink on ports of its own, and the processes that belong to one `FLWR_HOME` (found by their
+environment, ended by PID)."""
 
 from __future__ import annotations
 
 import logging
 import os
 import signal
+import socket
 import time
 from pathlib import Path
 
@@ -36,6 +38,19 @@ def quiet_flower_logs() -> None:
 def run_config_arg(run_config: dict[str, object]) -> str:
     """`--run-config` text: strings in double quotes, numbers as they are."""
     return " ".join(f'{k}="{v}"' if isinstance(v, str) else f"{k}={v}" for k, v in run_config.items())
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def own_local_superlink_env() -> dict[str, str]:
+    """Environment for `flwr run` to start its local SuperLink on free ports instead of 39091/39093 (Flower 1.42
+    reads these), so it runs beside a study or `make run`."""
+    return {"FLWR_LOCAL_SUPERLINK_HTTP_API_PORT": str(free_port()), "FLWR_LOCAL_CONTROL_API_PORT": str(free_port())}
 
 
 def processes_with_home(flwr_home: str | Path) -> list[int]:

@@ -24,6 +24,7 @@ from support.processes import descendants
 from fltp_flower.flower_processes import QUIET_FLOWER_ENV, run_config_arg
 
 REPO = Path(__file__).resolve().parents[2]
+WARM_TASK = re.compile(r"\[warm-clientapp\] pid (\d+): task (\d+) of this process, run (\d+)")
 DEPLOY = REPO / "deploy"
 BIN = Path(sys.executable).parent
 
@@ -153,6 +154,12 @@ class Loopback:
         proc = self.cli("supernode", "list", self.connection, "--format", "json")
         assert proc.returncode == 0, proc.stdout + proc.stderr
         return [n["node-id"] for n in json.loads(proc.stdout)["nodes"] if n["status"] == "online"]
+
+    def warm_tasks(self, name: str) -> list[tuple[int, int, int]]:
+        """(pid, task number in that interpreter, run id) of each task node `name`'s warm ClientApp process ran
+        (deploy/warm_clientapp.py logs one line per task into the node's log)."""
+        text = (self.work / "logs" / f"{name}.log").read_text()
+        return [(int(a), int(b), int(c)) for a, b, c in WARM_TASK.findall(text)]
 
     def logs_tail(self, chars: int = 1500) -> str:
         parts = []

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import math
-import re
 import subprocess
 import sys
 import time
@@ -31,15 +30,6 @@ def _wait_exit(proc: subprocess.Popen, seconds: float) -> int | None:
     while time.monotonic() < deadline and proc.poll() is None:
         time.sleep(0.5)
     return proc.poll()
-
-
-WARM_TASK = re.compile(r"\[warm-clientapp\] pid (\d+): task (\d+) of this process, run (\d+)")
-
-
-def _warm_tasks(loopback: Loopback, name: str) -> list[tuple[int, int, int]]:
-    """(pid, task number in that interpreter, run id) of each task the node's warm ClientApp process ran."""
-    text = (loopback.work / "logs" / f"{name}.log").read_text()
-    return [(int(a), int(b), int(c)) for a, b, c in WARM_TASK.findall(text)]
 
 
 def test_tls_authenticated_deployment_runs_fltp_dr(loopback: Loopback) -> None:
@@ -95,7 +85,7 @@ def test_tls_authenticated_deployment_runs_fltp_dr(loopback: Loopback) -> None:
     print(f"deployment per-round latency: {figures}")
 
     # warm ClientApp: every message of the run (describe, complexity, 2 x (values, train)) ran in one process
-    first = {name: _warm_tasks(loopback, name) for name in ("sn0", "sn1")}
+    first = {name: loopback.warm_tasks(name) for name in ("sn0", "sn1")}
     for name, tasks in first.items():
         assert len(tasks) >= 6 and len({pid for pid, _, _ in tasks}) == 1, (name, tasks)
         assert [n for _, n, _ in tasks] == list(range(1, len(tasks) + 1)), (name, tasks)
@@ -103,6 +93,6 @@ def test_tls_authenticated_deployment_runs_fltp_dr(loopback: Loopback) -> None:
     out2, _ = loopback.run_app({**RUN, "num-server-rounds": 1}, timeout=1200)
     assert sorted(_by_round(read_log(out2 / "rounds.mcap"), "/fl/round/eval")) == [0, 1]
     for name, before in first.items():
-        after = _warm_tasks(loopback, name)[len(before):]
+        after = loopback.warm_tasks(name)[len(before):]
         assert after and after[0][0] == before[0][0] and after[0][1] == 1 and after[0][2] != before[0][2], after
         assert "restarting the interpreter" in (loopback.work / "logs" / f"{name}.log").read_text()

@@ -6,7 +6,6 @@ run goes on, and the killed node rejoins when restarted."""
 from __future__ import annotations
 
 import math
-import re
 import threading
 import time
 
@@ -27,7 +26,6 @@ NODES = [
     f'partition-id=3 {P} fault="slow" fault-rounds="2" fault-seconds={TIMEOUT + 10}',
     'data-dir="/nonexistent/fltp-vehicle" client-id=40',
 ]
-WARM_PID = re.compile(r"\[warm-clientapp\] pid (\d+): task")
 RUN = {"strategy": "fltp", "f1": 1.0, "data": "synthetic:tiny", "val-size": 18, "batch-size": 16,
        "num-server-rounds": 3, "round-timeout": TIMEOUT}
 
@@ -103,7 +101,7 @@ def test_faults_are_recorded_and_the_run_goes_on(loopback: Loopback) -> None:
     # warm ClientApp processes: the raising node's one process served all its messages (a raising ClientApp
     # is an error reply, not a dead process); the killed node's came back as a new process after the restart
     def pids(name: str) -> list[int]:
-        return [int(x) for x in WARM_PID.findall((loopback.work / "logs" / f"{name}.log").read_text())]
+        return [pid for pid, _, _ in loopback.warm_tasks(name)]
     assert len(pids("sn2")) >= 5 and len(set(pids("sn2"))) == 1, pids("sn2")
     assert len(set(pids("sn1"))) == 2, pids("sn1")
     evals = {m["round"]: m["metrics"] for m in log["/fl/round/eval"]}

@@ -5,7 +5,6 @@ SuperLink it started, by PID, afterwards."""
 from __future__ import annotations
 
 import os
-import socket
 import subprocess
 import sys
 import time
@@ -16,18 +15,13 @@ import pytest
 
 from fltp_flower.flower_processes import (
     QUIET_FLOWER_ENV,
+    own_local_superlink_env,
     processes_with_home,
     run_config_arg,
     stop_processes_with_home,
 )
 
 REPO = Path(__file__).resolve().parents[2]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 class FlowerRunner:
@@ -38,9 +32,7 @@ class FlowerRunner:
         self.runs_home = root / "runs"
         self.env = {**os.environ, **QUIET_FLOWER_ENV, "FLWR_HOME": str(self.flwr_home),
                     "FLTP_DATA_HOME": str(data_home), "FLTP_RUNS_HOME": str(self.runs_home), "OMP_NUM_THREADS": "1",
-                    # the local SuperLink `flwr run` starts: its HTTP and control ports (Flower 1.42 reads these)
-                    "FLWR_LOCAL_SUPERLINK_HTTP_API_PORT": str(_free_port()),
-                    "FLWR_LOCAL_CONTROL_API_PORT": str(_free_port())}
+                    **own_local_superlink_env()}
 
     def command(self, num_supernodes: int, **run_config: object) -> list[str]:
         return [str(Path(sys.executable).parent / "flwr"), "run", str(REPO), "--stream",

@@ -8,7 +8,6 @@ from __future__ import annotations
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -19,7 +18,13 @@ from pathlib import Path
 import pytest
 from support.processes import descendants
 
-from fltp_flower.flower_processes import QUIET_FLOWER_ENV, run_config_arg, stop_processes_with_home
+from fltp_flower.flower_processes import (
+    QUIET_FLOWER_ENV,
+    free_port,
+    own_local_superlink_env,
+    run_config_arg,
+    stop_processes_with_home,
+)
 from fltp_flower.recording.mcap_log import read_log
 
 pytestmark = pytest.mark.slow
@@ -28,11 +33,6 @@ BIN = Path(sys.executable).parent
 RUN = {"data": "synthetic:tiny", "val-size": 18, "batch-size": 16, "num-server-rounds": 1, "strategy": "fltp-dr",
        "f1": 1.0, "nu": 1, "record-scenes": 0}
 
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _cmdline(pid: int) -> str:
@@ -49,8 +49,15 @@ def _alive_nodes(address: str, env: dict[str, str]) -> int:
     return int(proc.stdout.strip().splitlines()[-1]) if proc.returncode == 0 and proc.stdout.strip() else 0
 
 
+def _gone(pid: int) -> bool:
+    try:
+        return "State:\tZ" in Path(f"/proc/{pid}/status").read_text()  # a zombie counts as gone
+    except OSError:
+        return True
+
+
 def _stop(proc: subprocess.Popen) -> None:
-    """SIGTERM the node's process group and every process below it, then SIGKILL what is left."""
+    """SIGTERM the node and every process below it, then SIGKILL what is left after 15 s."""
     pids = {proc.pid} | descendants(proc.pid)
     for sig in (signal.SIGTERM, signal.SIGKILL):
         for pid in pids:
@@ -59,21 +66,21 @@ def _stop(proc: subprocess.Popen) -> None:
             except ProcessLookupError:
                 pass
         deadline = time.monotonic() + 15
-        while time.monotonic() < deadline and proc.poll() is None:
+        while time.monotonic() < deadline and not all(_gone(p) for p in pids):
             time.sleep(0.2)
-        if all(not Path(f"/proc/{p}").exists() or "State:\tZ" in Path(f"/proc/{p}/status").read_text()
-               for p in pids if Path(f"/proc/{p}/status").exists()):
+        proc.poll()
+        if all(_gone(p) for p in pids):
             break
 
 
 def test_simulation_runs_on_a_two_node_ray_cluster(tmp_path: Path) -> None:
     ray_dir = Path(tempfile.mkdtemp(prefix="fltp-ray-", dir="/tmp"))  # short: Ray's socket paths are limited
-    port = _free_port()
+    port = free_port()
     address = f"127.0.0.1:{port}"
     home, runs = tmp_path / "flwr-home", tmp_path / "runs"
     env = {**os.environ, **QUIET_FLOWER_ENV, "FLWR_HOME": str(home), "FLTP_DATA_HOME": str(tmp_path / "data"),
            "OMP_NUM_THREADS": "1", "RAY_ADDRESS": address, "RAY_USAGE_STATS_ENABLED": "0",
-           "FLWR_LOCAL_SUPERLINK_HTTP_API_PORT": str(_free_port()), "FLWR_LOCAL_CONTROL_API_PORT": str(_free_port()),
+           **own_local_superlink_env(),
            "PATH": f"{BIN}:{os.environ.get('PATH', '')}", "FLWR_BIN_DIR": str(BIN)}
     node = [str(REPO / "deploy" / "ray_node.sh"), "--num-cpus", "1", "--temp-dir", str(ray_dir)]
     logs = tmp_path / "ray-logs"
@@ -126,5 +133,4 @@ def test_simulation_runs_on_a_two_node_ray_cluster(tmp_path: Path) -> None:
         for proc in reversed(nodes):
             _stop(proc)
         shutil.rmtree(ray_dir, ignore_errors=True)
-    leftover = [p for proc in nodes for p in [proc.pid] if proc.poll() is None]
-    assert not leftover
+    assert not [proc.pid for proc in nodes if proc.poll() is None]
