@@ -1,5 +1,5 @@
 """Faults survived in a real TLS + authenticated loopback deployment (one deployment, several faulty nodes):
-a SuperNode killed in the middle of training, a ClientApp that raises / sends NaN weights / wrongly shaped
+a SuperNode killed in the middle of a train message, a ClientApp that raises / sends NaN weights / wrongly shaped
 arrays / answers too late, and a node whose data directory is missing. Each is recorded, never aggregated, the
 run goes on, and the killed node rejoins when restarted."""
 
@@ -17,11 +17,14 @@ from fltp_flower.recording.mcap_log import read_log
 
 pytestmark = pytest.mark.slow
 TIMEOUT = 180.0  # round-timeout: a normal exchange takes 10-60 s idle, up to ~130 s on a loaded 2-core box
+KILL_HOLD_S = 60.0  # sn1's round-2 reply waits this long; the kill comes ~1 s after the message arrives
 RESTART_AFTER_S = 65.0  # > 2 x 30 s heartbeat: the SuperLink has declared the killed node unavailable
 P = "num-partitions=6"
 NODES = [
     f"partition-id=0 {P}",  # good
-    f"partition-id=1 {P}",  # killed in round 2, restarted
+    # killed in round 2, restarted; its round-2 reply is held (slow fault) so the kill lands before it
+    # leaves, however fast training is
+    f'partition-id=1 {P} fault="slow" fault-rounds="2" fault-seconds={KILL_HOLD_S}',
     f'partition-id=2 {P} fault="raise,nan-weights,bad-shape" fault-rounds="1,2,3"',
     f'partition-id=3 {P} fault="slow" fault-rounds="2" fault-seconds={TIMEOUT + 10}',
     'data-dir="/nonexistent/fltp-vehicle" client-id=40',
@@ -46,7 +49,7 @@ class Killer:
             log = self.loopback.work / "logs" / "sn1.log"
             while not self.stop.is_set():
                 if log.read_text(errors="replace").count("Receiving: train message") >= 2:
-                    time.sleep(1.0)  # its ClientApp is now training
+                    time.sleep(1.0)  # its ClientApp is now training or holding its reply
                     self.loopback.kill("sn1")
                     self.killed_at = time.monotonic()
                     break
