@@ -1,7 +1,7 @@
 """How server time and memory grow with the number of simulated clients C (issue 12's scale table).
 
     python benchmarks/bench_scale.py [--clients 10,100,1000] [--strategies fltp-dr,fltp] [--rounds 2]
-                                     [--staleness 0] [--data synthetic:scale] [--work DIR]
+                                     [--staleness 0] [--in-flight 0] [--data synthetic:scale] [--work DIR]
 
 Each (C, strategy, max-staleness) is one real `flwr run` in the simulation engine (C SuperNodes, 1 CPU each,
 IID partition of `--data`, f1 = 0.1 so k1 = C/10 and FLTP-DR's ν = ⌊k1/2⌋, E = 1, HiVT-64, no central evaluation after round 0 except
@@ -11,6 +11,7 @@ under its Flower home is sampled. Printed per run, over rounds 1..R (the round l
   server s (%)   selection + aggregation + evaluation + checkpoint + round log, and its share of the round
   query s (%)    the values exchange (FLTP-DR: every client's loss) and its share
   queried        clients asked per round
+  flight         the run's `max-in-flight` (0 = auto: 2 per CPU in simulation; -1 = all C messages at once)
   peak MB        the simulation process (ServerApp + Flower's engine), the largest and the sum of the ClientApp
                  actors, the SuperLink
 """
@@ -104,13 +105,15 @@ class MemorySampler:
         return out
 
 
-def run_one(work: Path, data: str, clients: int, strategy: str, rounds: int, staleness: int) -> dict:
-    name = f"c{clients}-{strategy}-s{staleness}"
+def run_one(work: Path, data: str, clients: int, strategy: str, rounds: int, staleness: int,
+            in_flight: int = 0) -> dict:
+    name = f"c{clients}-{strategy}-s{staleness}-f{in_flight}"
     home, out = work / f"home-{name}", work / f"runs-{name}"
     nu = num_selected(F1, clients) // 2  # ν = ⌊k1/2⌋: half by complexity, the rest by the loss query
     cfg = {"data": data, "alpha": 0.0, "strategy": strategy, "f1": F1, "nu": nu,
            "local-epochs": 1, "batch-size": 32, "num-server-rounds": rounds, "eval-interval": rounds,
-           "val-size": 60, "record-scenes": 0, "max-staleness": staleness, "round-timeout": 3600.0,
+           "val-size": 60, "record-scenes": 0, "max-staleness": staleness, "max-in-flight": in_flight,
+           "round-timeout": 3600.0,
            "output-dir": str(out)}
     env = {**os.environ, **QUIET_FLOWER_ENV, "FLWR_HOME": str(home), "OMP_NUM_THREADS": "1",
            **own_local_superlink_env(),
@@ -126,7 +129,7 @@ def run_one(work: Path, data: str, clients: int, strategy: str, rounds: int, sta
                 time.sleep(1)
     finally:
         stop_processes_with_home(home)
-    return {"name": name, "clients": clients, "strategy": strategy, "staleness": staleness,
+    return {"name": name, "clients": clients, "strategy": strategy, "staleness": staleness, "in_flight": in_flight,
             **figures(next(out.glob("*/rounds.mcap")), mem.by_role()), "wall_s": time.monotonic() - t0}
 
 
@@ -145,12 +148,12 @@ def figures(log_path: Path, roles: dict[str, list[int]] | None = None) -> dict:
             "actors_mb": sum(mb.get("actor", [0])), "superlink_mb": max(mb.get("superlink", [0])), "log": str(log_path)}
 
 
-HEADER = (f"{'C':>6} {'strategy':<9}{'stale':>6}{'setup s':>9}{'round s':>9}{'server s':>10}{'(%)':>7}{'query s':>9}"
+HEADER = (f"{'C':>6} {'strategy':<9}{'stale':>6}{'flight':>7}{'setup s':>9}{'round s':>9}{'server s':>10}{'(%)':>7}{'query s':>9}"
           f"{'(%)':>7}{'queried':>9}{'sim MB':>8}{'actor MB':>10}{'actors MB':>11}{'link MB':>9}")
 
 
 def row(r: dict) -> str:
-    return (f"{r['clients']:>6} {r['strategy']:<9}{r['staleness']:>6}{r['setup_s']:>9.1f}{r['round_s']:>9.1f}"
+    return (f"{r['clients']:>6} {r['strategy']:<9}{r['staleness']:>6}{r.get('in_flight', 0):>7}{r['setup_s']:>9.1f}{r['round_s']:>9.1f}"
             f"{r['server_s']:>10.2f}{100 * r['server_s'] / r['round_s']:>6.1f}%{r['query_s']:>9.1f}"
             f"{100 * r['query_s'] / r['round_s']:>6.1f}%{r['queried']:>9.0f}{r['sim_mb']:>8.0f}{r['actor_max_mb']:>10.0f}"
             f"{r['actors_mb']:>11.0f}{r['superlink_mb']:>9.0f}")
@@ -162,6 +165,7 @@ def main() -> None:
     parser.add_argument("--strategies", default="fltp-dr,fltp")
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--staleness", default="0", help="max-staleness values for fltp-dr, e.g. 0,3")
+    parser.add_argument("--in-flight", default="0", help="max-in-flight values, e.g. -1,0 (-1: all at once)")
     parser.add_argument("--data", default="synthetic:scale")
     parser.add_argument("--work", type=Path, default=None)
     args = parser.parse_args()
@@ -173,8 +177,9 @@ def main() -> None:
     for clients in (int(c) for c in args.clients.split(",")):
         for strategy in args.strategies.split(","):
             for staleness in ([int(s) for s in args.staleness.split(",")] if strategy == "fltp-dr" else [0]):
-                r = run_one(work, args.data, clients, strategy, args.rounds, staleness)
-                print(row(r), f"  (wall {r['wall_s']:.0f} s; {r['log']})", flush=True)
+                for in_flight in (int(f) for f in args.in_flight.split(",")):
+                    r = run_one(work, args.data, clients, strategy, args.rounds, staleness, in_flight)
+                    print(row(r), f"  (wall {r['wall_s']:.0f} s; {r['log']})", flush=True)
 
 
 if __name__ == "__main__":

@@ -44,6 +44,7 @@ class RunConfig:
     max_update_norm: float = 0.0  # reject client updates whose change exceeds this L2 norm (0 = no bound)
     num_clients: int = 0  # clients to wait for before round 1 (0 = the manifest's, or the nodes online)
     max_staleness: int = 0  # FLTP-DR: reuse a client's loss for up to this many rounds (0 = query all)
+    max_in_flight: int = 0  # messages of a phase in flight at once: 0 = auto (simulation 2 per CPU), < 0 = all
     record_scenes: int = 6  # validation scenes drawn in the run's Rerun recording (E/M/H in turn)
     resume: str = ""  # a previous run's output folder: continue after its last completed round
     bind_node_keys: bool = False  # SuperNode auth: a client id is accepted only from the key it registered with

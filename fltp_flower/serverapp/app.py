@@ -133,7 +133,7 @@ def main(grid: Grid, context: Context) -> None:
                 cfg, num_clients, round_log=round_log, query_timeout=cfg.round_timeout,
                 max_update_norm=cfg.max_update_norm, bind_node_keys=cfg.bind_node_keys,
                 partition_sizes=partition_sizes(state.manifest.clients) if cfg.manifest or simulated(grid) else None,
-                aggregation=cfg.aggregation)
+                aggregation=cfg.aggregation, max_in_flight=cfg.max_in_flight)
             if cfg.aggregation == "hajek" and not supports_inclusion(strategy.selector, num_clients):
                 raise ValueError(f"aggregation 'hajek' needs inclusion probabilities, which {cfg.strategy} with "
                                  f"a candidate pool smaller than C does not have (docs/experiments.md)")

@@ -4,6 +4,7 @@ moves messages, keeps the client-id <-> node-id map and records every decision i
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import asdict, dataclass
@@ -47,20 +48,39 @@ class ClientInfo:
     public_key: str = ""  # sha256 of the SuperNode public key it registered from ("" when the grid shows none)
 
 
-def send_and_receive(grid: Grid, messages: list[Message], timeout: float | None, poll_s: float) -> list[Message]:
+def send_and_receive(grid: Grid, messages: list[Message], timeout: float | None, poll_s: float,
+                     max_in_flight: int | None = None) -> list[Message]:
     """Push `messages` and pull their replies every `poll_s` until all came or `timeout` s passed (None: no
-    limit): `Grid.send_and_receive` with our own poll interval (Flower's deployment grid sleeps 3 s per poll)."""
-    pending = set(grid.push_messages(messages))
+    limit): `Grid.send_and_receive` with our own poll interval (Flower's deployment grid sleeps 3 s). With
+    `max_in_flight`, at most that many are pushed and not yet answered at a time, in their order (the next is
+    pushed when a reply comes): Flower's simulation engine scans every stored message for every node each
+    0.1 s, so pushing all C at once costs C² per scan."""
     end = None if timeout is None else time.monotonic() + timeout
+    queue = list(messages)
+    limit = len(queue) if max_in_flight is None else max(1, max_in_flight)
+    pending: set[str] = set()
     replies: list[Message] = []
-    while pending:
+    while queue or pending:
+        if queue and len(pending) < limit:
+            batch, queue = queue[:limit - len(pending)], queue[limit - len(pending):]
+            pending |= set(grid.push_messages(batch))
         got = list(grid.pull_messages(pending))
         replies += got
         pending -= {m.metadata.reply_to_message_id for m in got}
-        if not pending or (end is not None and time.monotonic() >= end):
+        if not (queue or pending) or (end is not None and time.monotonic() >= end):
             break
-        time.sleep(poll_s)
+        if not got or not queue:
+            time.sleep(poll_s)
     return replies
+
+
+def in_flight_limit(grid: Grid, max_in_flight: int) -> int | None:
+    """Messages in flight at a time: `max_in_flight` when > 0, no limit when < 0; 0 (auto): 2 per CPU of this
+    machine in Flower's simulation (its actors run at most one message per CPU), no limit in a deployment
+    (SuperNodes work in parallel)."""
+    if max_in_flight != 0:
+        return max_in_flight if max_in_flight > 0 else None
+    return 2 * (os.cpu_count() or 1) if R.simulated(grid) else None
 
 
 class FLTPStrategy(FedAvg):
@@ -82,6 +102,7 @@ class FLTPStrategy(FedAvg):
         aggregation: str = "fedavg",
         poll_interval: float = 0.1,
         pack_arrays: bool = True,
+        max_in_flight: int = 0,
     ) -> None:
         """`partition_sizes` (client id -> scenes of its manifest partition) when the server knows the
         federation is that manifest: describe then refuses other ids and a K_c above the size.
@@ -91,7 +112,8 @@ class FLTPStrategy(FedAvg):
         round's rule selects c; recorded in the round log; docs/experiments.md).
         `poll_interval`: seconds between pulls of replies (Flower's deployment grid waits 3 s).
         `pack_arrays`: send the weights as one Array per dtype (fltp_flower.wire: 3–4 message objects instead
-        of one per tensor); False for a ClientApp that reads one Array per tensor. Replies may use either form."""
+        of one per tensor); False for a ClientApp that reads one Array per tensor. Replies may use either form.
+        `max_in_flight`: messages of a phase pushed and not yet answered at a time (`in_flight_limit`)."""
         if aggregation not in AGGREGATIONS:
             raise ValueError(f"aggregation must be one of {AGGREGATIONS}, got {aggregation!r}")
         super().__init__(fraction_train=1.0, fraction_evaluate=1.0, min_available_nodes=1, min_train_nodes=1,
@@ -105,6 +127,7 @@ class FLTPStrategy(FedAvg):
         self.query_timeout = query_timeout
         self.poll_interval = poll_interval
         self.pack_arrays = pack_arrays
+        self.max_in_flight = max_in_flight
         self.max_update_norm = max_update_norm
         self.min_clients = min_clients
         self.wait_for_nodes_s = wait_for_nodes_s
@@ -132,7 +155,8 @@ class FLTPStrategy(FedAvg):
         another client)."""
         ids = sorted(client_nodes)
         messages = [Message(content, dst_node_id=client_nodes[c], message_type=message_type) for c in ids]
-        replies = send_and_receive(grid, messages, timeout, self.poll_interval) if messages else []
+        replies = (send_and_receive(grid, messages, timeout, self.poll_interval,
+                                    in_flight_limit(grid, self.max_in_flight)) if messages else [])
         sent = {m.metadata.message_id: c for m, c in zip(messages, ids, strict=True)}
         ok: dict[int, RecordDict] = {}
         failed: dict[int, str] = {}

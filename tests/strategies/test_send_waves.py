@@ -1,0 +1,80 @@
+"""`send_and_receive` with a bound on the messages in flight (simulation: the engine's per-scan cost grows with the
+stored messages), against a grid whose replies come one pull after their push, as a SuperLink's do."""
+
+from __future__ import annotations
+
+import uuid
+from collections.abc import Iterable
+
+from flwr.app import Message, MetricRecord, RecordDict
+
+from fltp_flower.strategies.fltp import in_flight_limit, send_and_receive
+from support.grid_inprocess import set_task_identity
+
+
+class DelayedGrid:
+    """Answers each pushed message at the first pull after the one following its push; nodes in `silent`
+    never answer. Records the most messages pushed and unanswered at once and the push order."""
+
+    def __init__(self, silent: Iterable[int] = ()) -> None:
+        self.silent = set(silent)
+        self.pushed: list[int] = []
+        self._waiting: dict[str, Message] = {}
+        self._ready: dict[str, Message] = {}
+        self.most_in_flight = 0
+
+    def push_messages(self, messages: Iterable[Message]) -> list[str]:
+        ids = []
+        for msg in messages:
+            msg.metadata.__dict__["_message_id"] = uuid.uuid4().hex
+            ids.append(msg.metadata.message_id)
+            self.pushed.append(msg.metadata.dst_node_id)
+            if msg.metadata.dst_node_id not in self.silent:
+                self._waiting[msg.metadata.message_id] = msg
+        self.most_in_flight = max(self.most_in_flight, len(self._waiting) + len(self._ready))
+        return ids
+
+    def pull_messages(self, message_ids: Iterable[str]) -> list[Message]:
+        wanted = set(message_ids)
+        got = [self._ready.pop(i) for i in list(self._ready) if i in wanted]
+        for i, msg in list(self._waiting.items()):  # answered by the next pull
+            content = RecordDict({"metrics": MetricRecord({"node": msg.metadata.dst_node_id})})
+            self._ready[i] = Message(content, reply_to=msg)
+            del self._waiting[i]
+        return got
+
+
+def _messages(n: int) -> list[Message]:
+    set_task_identity(run_id=3, node_id=1)
+    return [Message(RecordDict(), dst_node_id=100 + i, message_type="query.values") for i in range(n)]
+
+
+def test_a_bound_keeps_at_most_that_many_in_flight_and_all_replies_come_in_order() -> None:
+    grid = DelayedGrid()
+    replies = send_and_receive(grid, _messages(10), timeout=10.0, poll_s=0.001, max_in_flight=3)  # type: ignore[arg-type]
+    assert grid.most_in_flight == 3
+    assert grid.pushed == [100 + i for i in range(10)]
+    assert sorted(int(r.content["metrics"]["node"]) for r in replies) == [100 + i for i in range(10)]
+
+
+def test_without_a_bound_all_are_pushed_at_once() -> None:
+    grid = DelayedGrid()
+    replies = send_and_receive(grid, _messages(10), timeout=10.0, poll_s=0.001)  # type: ignore[arg-type]
+    assert grid.most_in_flight == 10 and len(replies) == 10
+
+
+def test_a_node_that_never_answers_holds_one_slot_until_the_timeout() -> None:
+    grid = DelayedGrid(silent={101})
+    replies = send_and_receive(grid, _messages(6), timeout=0.5, poll_s=0.001, max_in_flight=2)  # type: ignore[arg-type]
+    assert grid.pushed == [100 + i for i in range(6)]  # the others went on through the one free slot
+    assert sorted(int(r.content["metrics"]["node"]) for r in replies) == [100, 102, 103, 104, 105]
+
+
+def test_auto_limit_is_bounded_in_simulation_and_open_in_a_deployment() -> None:
+    class InMemoryGrid(DelayedGrid):  # what reports.simulated() recognises as Flower's simulation grid
+        pass
+
+    assert in_flight_limit(DelayedGrid(), 0) is None  # type: ignore[arg-type]
+    assert 2 <= in_flight_limit(InMemoryGrid(), 0) <= 2 * 1024  # type: ignore[arg-type,operator]
+    assert in_flight_limit(DelayedGrid(), 5) == 5  # type: ignore[arg-type]
+    assert in_flight_limit(InMemoryGrid(), -1) is None  # type: ignore[arg-type]
