@@ -8,7 +8,8 @@ IID partition of `--data`, f1 = 0.1 so k1 = C/10 and FLTP-DR's ν = ⌊k1/2⌋, 
 the last round) on free local SuperLink ports. While it runs, the peak resident memory (VmHWM) of every process
 under its Flower home is sampled. Printed per run, over rounds 1..R (the round log's /fl/round/timing):
   round s        mean wall time of a round (deploy/round_latency.py: from the round log's log times)
-  server s (%)   selection + aggregation + evaluation + checkpoint + round log, and its share of the round
+  server s (%)   selection + aggregation + checkpoint + round log, and its share of the round
+  eval s         the central evaluation on the validation set (last round only; not server overhead)
   query s (%)    the values exchange (FLTP-DR: every client's loss) and its share
   queried        clients asked per round
   flight         the run's `max-in-flight` (0 = auto: 2 per CPU in simulation; -1 = all C messages at once)
@@ -47,7 +48,7 @@ from fltp_flower.strategies.selectors.base import num_selected
 
 BIN = Path(sys.executable).parent
 F1 = 0.1
-SERVER_KEYS = ("select_s", "aggregate_s", "eval_s", "checkpoint_s", "log_s")
+SERVER_KEYS = ("select_s", "aggregate_s", "checkpoint_s", "log_s")
 
 
 
@@ -140,21 +141,22 @@ def figures(log_path: Path, roles: dict[str, list[int]] | None = None) -> dict:
     queried = [len(m["queried"]) for m in log["/fl/round/candidates"] if m["round"] > 0]
     server = sum(sum(t.get(k, 0.0) for k in SERVER_KEYS) for t in rows) / len(rows)
     query = sum(t.get("query_s", 0.0) for t in rows) / len(rows)
+    evaluation = sum(t.get("eval_s", 0.0) for t in rows) / len(rows)
     latency = round_latency(log_path)  # from the log times: everything in the round
     mb = {r: [kb / 1024 for kb in v] for r, v in (roles or {}).items()}
     return {"round_s": float(latency["mean_total_s"]), "setup_s": float(latency["setup_s"]), "server_s": server,
-            "query_s": query, "queried": sum(queried) / max(len(queried), 1),
+            "eval_s": evaluation, "query_s": query, "queried": sum(queried) / max(len(queried), 1),
             "sim_mb": max(mb.get("simulation", [0])), "actor_max_mb": max(mb.get("actor", [0])),
             "actors_mb": sum(mb.get("actor", [0])), "superlink_mb": max(mb.get("superlink", [0])), "log": str(log_path)}
 
 
-HEADER = (f"{'C':>6} {'strategy':<9}{'stale':>6}{'flight':>7}{'setup s':>9}{'round s':>9}{'server s':>10}{'(%)':>7}{'query s':>9}"
+HEADER = (f"{'C':>6} {'strategy':<9}{'stale':>6}{'flight':>7}{'setup s':>9}{'round s':>9}{'server s':>10}{'(%)':>7}{'eval s':>8}{'query s':>9}"
           f"{'(%)':>7}{'queried':>9}{'sim MB':>8}{'actor MB':>10}{'actors MB':>11}{'link MB':>9}")
 
 
 def row(r: dict) -> str:
     return (f"{r['clients']:>6} {r['strategy']:<9}{r['staleness']:>6}{r.get('in_flight', 0):>7}{r['setup_s']:>9.1f}{r['round_s']:>9.1f}"
-            f"{r['server_s']:>10.2f}{100 * r['server_s'] / r['round_s']:>6.1f}%{r['query_s']:>9.1f}"
+            f"{r['server_s']:>10.2f}{100 * r['server_s'] / r['round_s']:>6.1f}%{r.get('eval_s', 0.0):>8.2f}{r['query_s']:>9.1f}"
             f"{100 * r['query_s'] / r['round_s']:>6.1f}%{r['queried']:>9.0f}{r['sim_mb']:>8.0f}{r['actor_max_mb']:>10.0f}"
             f"{r['actors_mb']:>11.0f}{r['superlink_mb']:>9.0f}")
 

@@ -18,6 +18,7 @@ def validate_update(update: Arrays, reference: Arrays, max_norm: float = 0.0) ->
     missing, extra = set(reference) - set(update), set(update) - set(reference)
     if missing or extra:
         return f"keys differ from the global model (missing {sorted(missing)[:3]}, extra {sorted(extra)[:3]})"
+    bounded = max_norm > 0
     sq = 0.0
     for key, ref in reference.items():
         arr = update[key]
@@ -28,8 +29,9 @@ def validate_update(update: Arrays, reference: Arrays, max_norm: float = 0.0) ->
                 return f"{key}: dtype {arr.dtype} is not floating"
             if not np.all(np.isfinite(arr)):
                 return f"{key}: non-finite values"
-            sq += float(np.sum((arr.astype(np.float64) - ref.astype(np.float64)) ** 2))
-    if max_norm > 0 and np.sqrt(sq) > max_norm:
+            if bounded:
+                sq += float(np.sum((arr.astype(np.float64) - ref.astype(np.float64)) ** 2))
+    if bounded and np.sqrt(sq) > max_norm:
         return f"update norm {np.sqrt(sq):.3g} exceeds the bound {max_norm:.3g}"
     return None
 
@@ -43,13 +45,19 @@ def fedavg(updates: Sequence[Arrays], num_examples: Sequence[float], reference: 
     total = float(sum(num_examples))
     if total <= 0:
         raise ValueError(f"fedavg: total number of examples is {total}")
-    out: dict[str, np.ndarray] = {}
-    for key, ref in reference.items():
-        if not np.issubdtype(ref.dtype, np.floating):
-            out[key] = np.array(ref, copy=True)
-            continue
-        acc = np.zeros(ref.shape, dtype=np.float64)
+    out = {key: np.array(ref, copy=True) for key, ref in reference.items()
+           if not np.issubdtype(ref.dtype, np.floating)}
+    float_keys = [key for key, ref in reference.items() if np.issubdtype(ref.dtype, np.floating)]
+    sizes = [int(np.asarray(reference[key]).size) for key in float_keys]
+    if float_keys:  # all float arrays as one flat float64 vector: the same per-element sums, ~100x fewer calls
+        acc = np.zeros(sum(sizes), dtype=np.float64)
+        term = np.empty_like(acc)
         for update, k in zip(updates, num_examples, strict=True):
-            acc += (float(k) / total) * update[key].astype(np.float64)
-        out[key] = acc.astype(ref.dtype)
-    return out
+            term[:] = np.concatenate([np.asarray(update[key]).ravel() for key in float_keys])
+            term *= float(k) / total
+            acc += term
+        offsets = np.cumsum([0, *sizes])
+        for key, lo, hi in zip(float_keys, offsets[:-1], offsets[1:], strict=True):
+            ref = np.asarray(reference[key])
+            out[key] = acc[lo:hi].reshape(ref.shape).astype(ref.dtype)
+    return {key: out[key] for key in reference}

@@ -55,3 +55,27 @@ def test_validate_update_norm_bound() -> None:
     assert validate_update(update, REF, max_norm=3.0) is None
     assert "exceeds the bound" in (validate_update(update, REF, max_norm=1.5) or "")
     assert validate_update(update, REF) is None
+
+
+def test_fedavg_equals_the_per_array_formula_bit_for_bit() -> None:
+    """The flat float64 accumulation gives exactly Σ_c (K_c / K̃) · float64(w_c) per array, cast back to its dtype,
+    over mixed shapes and float dtypes (integer buffers from the reference)."""
+    rng = np.random.default_rng(3)
+    shapes = {"a": ((3, 5), np.float32), "b": ((7,), np.float64), "c": ((), np.float32), "n": ((2,), np.int64),
+              "d": ((4, 1, 2), np.float32)}
+    ref = {k: rng.normal(size=s).astype(t) for k, (s, t) in shapes.items()}
+    updates = [{k: (rng.normal(size=s) * 10.0 ** rng.integers(-6, 3)).astype(t) for k, (s, t) in shapes.items()}
+               for _ in range(9)]
+    counts = [int(x) for x in rng.integers(1, 50, 9)]
+    out = fedavg(updates, counts, ref)
+    total = float(sum(counts))
+    assert list(out) == list(ref)
+    for key, r in ref.items():
+        if key == "n":
+            np.testing.assert_array_equal(out[key], r)
+            continue
+        acc = np.zeros(r.shape, np.float64)
+        for u, k in zip(updates, counts, strict=True):
+            acc += (float(k) / total) * u[key].astype(np.float64)
+        assert out[key].dtype == r.dtype and out[key].shape == r.shape
+        assert out[key].tobytes() == acc.astype(r.dtype).tobytes(), key
