@@ -64,8 +64,9 @@ def log_times(mcap: Path) -> tuple[float, float]:
     return (eval0 - records[0][1]) / 1e9, (records[-1][1] - eval0) / 1e9
 
 
-def plain_loop(config: dict[str, object], nodes: int, trained: dict[int, list[int]]) -> tuple[float, dict]:
-    """(seconds of rounds 1..R, final metrics) of the same rounds in a plain loop in this process."""
+def plain_loop(config: dict[str, object], nodes: int, trained: dict[int, list[int]]) -> tuple[float, float, dict]:
+    """(seconds of rounds 1..R, seconds of local training in them, final metrics) of the same rounds in a plain
+    loop in this process."""
     torch.set_num_threads(THREADS)
     cfg = RunConfig.from_flower(config)
     state = RunState.create(cfg, nodes)
@@ -84,6 +85,7 @@ def plain_loop(config: dict[str, object], nodes: int, trained: dict[int, list[in
     evaluated(weights)  # round 0, as the simulation does before its clock starts
     start = time.perf_counter()
     metrics: dict = {}
+    training_s = 0.0
     tc = TrainConfig(cfg.local_epochs, cfg.batch_size, cfg.lr, cfg.weight_decay)
     for rnd in sorted(trained):
         updates, counts = [], []
@@ -93,9 +95,10 @@ def plain_loop(config: dict[str, object], nodes: int, trained: dict[int, list[in
             result = train_local(state.family, local, data[cid], tc, client_seed(cfg.seed, rnd, cid))
             updates.append({k: v.detach().numpy() for k, v in local.state_dict().items()})
             counts.append(result.num_examples)
+            training_s += result.duration_s
         weights = fedavg(updates, counts, weights)
         metrics = evaluated(weights)
-    return time.perf_counter() - start, metrics
+    return time.perf_counter() - start, training_s, metrics
 
 
 def main() -> None:
@@ -114,7 +117,8 @@ def main() -> None:
     log = read_log(run / "rounds.mcap")
     trained = {m["round"]: sorted(c["id"] for c in m["clients"]) for m in log["/fl/round/train"]}
     startup_s, sim_s = log_times(run / "rounds.mcap")
-    plain_s, plain_metrics = plain_loop(config, args.nodes, trained)
+    sim_training_s = sum(float(c["duration_s"]) for m in log["/fl/round/train"] for c in m["clients"])
+    plain_s, plain_training_s, plain_metrics = plain_loop(config, args.nodes, trained)
     sim_metrics = log["/fl/round/eval"][-1]["metrics"]
     same = all(np.isclose(sim_metrics[k], plain_metrics[k], rtol=0, atol=1e-9) for k in ("minADE", "minFDE", "MR"))
     work = sum(len(v) for v in trained.values())
@@ -123,6 +127,9 @@ def main() -> None:
     print(f"simulation start-up (Ray, actors, data, complexity protocol): {startup_s:.1f} s  (not in the overhead)")
     print(f"rounds 1..{args.rounds}: simulation {sim_s:.1f} s, plain PyTorch loop {plain_s:.1f} s -> "
           f"overhead {sim_s / plain_s - 1:+.1%} (goal <= 10 %)")
+    print(f"  of which local training (train_local, as each reports it): simulation {sim_training_s:.1f} s, plain "
+          f"{plain_training_s:.1f} s; the rest (messages, scheduling, FedAvg, evaluation, checkpoints, log): "
+          f"{sim_s - sim_training_s:.1f} s vs {plain_s - plain_training_s:.1f} s")
     print(f"final minADE / minFDE: simulation {sim_metrics['minADE']:.4f} / {sim_metrics['minFDE']:.4f}, plain "
           f"{plain_metrics['minADE']:.4f} / {plain_metrics['minFDE']:.4f} -> {'same' if same else 'DIFFERENT'} work")
 

@@ -16,16 +16,22 @@ from fltp_flower.training import TrainConfig, batches, evaluate, selection_value
 
 
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory: pytest.TempPathFactory) -> tuple[list[dict], list[dict]]:
+def tiny_corpus(tmp_path_factory: pytest.TempPathFactory):
+    """The built-in tiny city, generated once for this module in its own data home."""
     mp = pytest.MonkeyPatch()
     mp.setenv("FLTP_DATA_HOME", str(tmp_path_factory.mktemp("data")))
-    corpus = open_corpus("synthetic:tiny")
+    yield open_corpus("synthetic:tiny")
+    mp.undo()
+
+
+@pytest.fixture(scope="module")
+def tiny(tiny_corpus) -> tuple[list[dict], list[dict]]:
+    corpus = tiny_corpus
     meta = metadata(corpus)
     suburb = meta[meta["city"] == "SUBURB"]
     family = model_family("hivt-64")
     train = samples(corpus, family, suburb[suburb["split"] == "train"]["seq_id"].tolist()[:6], "train")
     val = samples(corpus, family, suburb[suburb["split"] == "val"]["seq_id"].tolist()[:4], "val")
-    mp.undo()
     return train, val
 
 
@@ -98,3 +104,21 @@ def test_central_trainer_resumes_to_the_same_result(tiny, tmp_path: Path) -> Non
     assert [r["epoch"] for r in rows] == ["1", "2"]
     _, model = load_checkpoint(tmp_path / "b" / "best.pt", model_family)
     assert sum(p.numel() for p in model.parameters()) == 653_369
+
+
+def test_hpnet_trains_and_answers_queries_through_the_shared_loop(tiny_corpus) -> None:
+    """HPNet goes through the same train_local / selection_values / evaluate as HiVT (its batches carry
+    num_graphs): finite loss, weights moved, per-scene values."""
+    corpus = tiny_corpus
+    meta = metadata(corpus)
+    family = model_family("hpnet-small")
+    train = samples(corpus, family, meta[meta["split"] == "train"]["seq_id"].tolist()[:3], "train")
+    torch.manual_seed(0)
+    model = family.build(dropout=0.1)
+    before = [p.detach().clone() for p in model.parameters()]
+    result = train_local(family, model, train, TrainConfig(epochs=1, batch_size=2, lr=1e-3), seed=1)
+    assert result.num_examples == 3 and result.steps == 2 and torch.isfinite(torch.tensor(result.loss))
+    assert any(not torch.equal(a, b) for a, b in zip(before, model.parameters()))
+    values = selection_values(family, model, train, batch_size=2)
+    assert all(torch.isfinite(torch.tensor(float(values[k]))) for k in ("loss", "nll", "au"))
+    assert torch.isfinite(torch.tensor(evaluate(family, model, train, batch_size=2)["minADE"]))

@@ -170,8 +170,9 @@ def augment(
 def collate_hpnet(samples: list[dict]) -> dict:
     """Concatenate samples into one batch of torch tensors, offsetting every index.
 
-    Adds agent_batch (N,), lane_batch (L,), agent_ptr / lane_ptr / centerline_ptr (B + 1,);
-    agent_index becomes (B,) rows into the batch; origin (B, 2) float64; seq_id list[str].
+    Adds agent_batch (N,), lane_batch (L,), agent_ptr / lane_ptr / centerline_ptr (B + 1,), num_graphs = B
+    (the scene count the trainer weights losses by, as in HiVT's batches); agent_index becomes (B,) rows into the
+    batch; origin (B, 2) float64; seq_id list[str].
     """
     n_agents = np.array([len(s["agent_position"]) for s in samples], dtype=np.int64)
     n_lanes = np.array([len(s["lane_length"]) for s in samples], dtype=np.int64)
@@ -196,6 +197,7 @@ def collate_hpnet(samples: list[dict]) -> dict:
     batch["lane_batch"] = torch.repeat_interleave(torch.arange(len(samples)), torch.from_numpy(n_lanes))
     batch["origin"] = torch.from_numpy(np.stack([s["origin"] for s in samples]))
     batch["seq_id"] = [s["seq_id"] for s in samples]
+    batch["num_graphs"] = len(samples)
     return batch
 
 
