@@ -80,3 +80,19 @@ def test_fltp_nll_queries_a_pool_and_takes_the_top_nll(flower) -> None:
     assert sorted(nll) == sorted(queried)
     best = max(nll, key=lambda c: (nll[c], -c))
     assert selection[2]["selected"] == [best] and selection[2]["rules"][0]["rule"] == "top-nll"
+
+
+def test_hpnet_clients_train_and_answer_the_loss_query(flower) -> None:
+    """The HPNet family through the whole app: FLTP-DR's loss query, local training, FedAvg, evaluation."""
+    from fltp_flower.models.hpnet.model import HPNet
+
+    out, _ = flower.run(4, strategy="fltp-dr", f1=0.5, nu=1, model="hpnet-small", data="synthetic:tiny",
+                        **{"val-size": 9, "batch-size": 4, "num-server-rounds": 1, "record-scenes": 1})
+    log = read_log(out / "rounds.mcap")
+    assert not log["/fl/round/failures"], log["/fl/round/failures"]
+    loss = {v["id"]: v["loss"] for v in _by_round(log, "/fl/round/candidates")[1]["values"] if "loss" in v}
+    assert sorted(loss) == [0, 1, 2, 3] and all(math.isfinite(v) for v in loss.values())
+    assert len(_by_round(log, "/fl/round/train")[1]["clients"]) == 2
+    evals = _by_round(log, "/fl/round/eval")
+    assert sorted(evals) == [0, 1] and all(math.isfinite(evals[r]["metrics"]["minFDE"]) for r in (0, 1))
+    HPNet.from_preset("hpnet-small").load_state_dict(torch.load(out / "final_model.pt"))
