@@ -75,12 +75,24 @@ def send_and_receive(grid: Grid, messages: list[Message], timeout: float | None,
 
 
 def in_flight_limit(grid: Grid, max_in_flight: int) -> int | None:
-    """Messages in flight at a time: `max_in_flight` when > 0, no limit when < 0; 0 (auto): 2 per CPU of this
-    machine in Flower's simulation (its actors run at most one message per CPU), no limit in a deployment
-    (SuperNodes work in parallel)."""
+    """Messages in flight at a time: `max_in_flight` when > 0, no limit when < 0; 0 (auto): in Flower's simulation
+    2 per CPU of its Ray cluster (its actors run at most one message per CPU; this machine's CPUs before Ray is up),
+    no limit in a deployment (SuperNodes work in parallel)."""
     if max_in_flight != 0:
         return max_in_flight if max_in_flight > 0 else None
-    return 2 * (os.cpu_count() or 1) if R.simulated(grid) else None
+    return 2 * _simulation_cpus() if R.simulated(grid) else None
+
+
+def _simulation_cpus() -> int:
+    """CPUs of the Ray cluster this process's simulation engine runs on, else of this machine."""
+    try:
+        import ray
+
+        if ray.is_initialized():
+            return int(ray.cluster_resources().get("CPU", 0)) or (os.cpu_count() or 1)
+    except Exception:  # noqa: BLE001 - Ray absent or not reachable: this machine's count
+        pass
+    return os.cpu_count() or 1
 
 
 class FLTPStrategy(FedAvg):
