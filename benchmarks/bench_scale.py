@@ -12,6 +12,7 @@ under its Flower home is sampled. Printed per run, over rounds 1..R (the round l
   eval s         the central evaluation on the validation set (last round only; not server overhead)
   query s (%)    the values exchange (FLTP-DR: every client's loss) and its share
   queried        clients asked per round
+  minFDE         the final global model's on the validation set (what max-staleness may cost)
   flight         the run's `max-in-flight` (0 = auto: 2 per CPU in simulation; -1 = all C messages at once)
   peak MB        the simulation process (ServerApp + Flower's engine), the largest and the sum of the ClientApp
                  actors, the SuperLink
@@ -145,19 +146,19 @@ def figures(log_path: Path, roles: dict[str, list[int]] | None = None) -> dict:
     latency = round_latency(log_path)  # from the log times: everything in the round
     mb = {r: [kb / 1024 for kb in v] for r, v in (roles or {}).items()}
     return {"round_s": float(latency["mean_total_s"]), "setup_s": float(latency["setup_s"]), "server_s": server,
-            "eval_s": evaluation, "query_s": query, "queried": sum(queried) / max(len(queried), 1),
+            "eval_s": evaluation, "query_s": query, "min_fde": float(log["/fl/round/eval"][-1]["metrics"]["minFDE"]), "queried": sum(queried) / max(len(queried), 1),
             "sim_mb": max(mb.get("simulation", [0])), "actor_max_mb": max(mb.get("actor", [0])),
             "actors_mb": sum(mb.get("actor", [0])), "superlink_mb": max(mb.get("superlink", [0])), "log": str(log_path)}
 
 
 HEADER = (f"{'C':>6} {'strategy':<9}{'stale':>6}{'flight':>7}{'setup s':>9}{'round s':>9}{'server s':>10}{'(%)':>7}{'eval s':>8}{'query s':>9}"
-          f"{'(%)':>7}{'queried':>9}{'sim MB':>8}{'actor MB':>10}{'actors MB':>11}{'link MB':>9}")
+          f"{'(%)':>7}{'queried':>9}{'minFDE':>8}{'sim MB':>8}{'actor MB':>10}{'actors MB':>11}{'link MB':>9}")
 
 
 def row(r: dict) -> str:
     return (f"{r['clients']:>6} {r['strategy']:<9}{r['staleness']:>6}{r.get('in_flight', 0):>7}{r['setup_s']:>9.1f}{r['round_s']:>9.1f}"
             f"{r['server_s']:>10.2f}{100 * r['server_s'] / r['round_s']:>6.1f}%{r.get('eval_s', 0.0):>8.2f}{r['query_s']:>9.1f}"
-            f"{100 * r['query_s'] / r['round_s']:>6.1f}%{r['queried']:>9.0f}{r['sim_mb']:>8.0f}{r['actor_max_mb']:>10.0f}"
+            f"{100 * r['query_s'] / r['round_s']:>6.1f}%{r['queried']:>9.0f}{r.get('min_fde', float('nan')):>8.3f}{r['sim_mb']:>8.0f}{r['actor_max_mb']:>10.0f}"
             f"{r['actors_mb']:>11.0f}{r['superlink_mb']:>9.0f}")
 
 
