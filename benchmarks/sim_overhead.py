@@ -3,15 +3,17 @@ one process, side by side, with the same results.
 
     python benchmarks/sim_overhead.py [--rounds 4] [--nodes 4] [--f1 0.5] [--local-epochs 2] [--data synthetic:tiny]
 
-1. `flwr run` of FLTP (random selection) with `client-resources-num-cpus=2`, so Ray runs one ClientApp at a time
-   with 2 torch threads. Its round log gives the start-up (first record to the round-0 evaluation: Ray, actors,
+1. `flwr run` of FLTP (random selection) on a Ray of 1 CPU (`init-args-num-cpus=1 client-resources-num-cpus=1`),
+   so Ray runs one ClientApp at a time with 1 torch thread. Its round log gives the start-up (first record to the round-0 evaluation: Ray, actors,
    client data, complexity protocol) and the rounds (round-0 evaluation to the last record).
-2. The plain loop, in this process with 2 torch threads: the same data, manifest and initial model; per round the
+2. The plain loop, in this process with 1 torch thread: the same data, manifest and initial model; per round the
    clients the simulation trained (read from its log), `train_local` with the same per-client seed, FedAvg in the
    same order, central evaluation on the same validation set; timed from the round-0 evaluation's end.
 
-Prints both, the overhead (simulation rounds / plain rounds - 1; goal <= 10 %), and whether the final metrics are
-equal (they must be: same work). Ray's start-up is reported separately, not in the overhead.
+Prints both, the overhead (simulation rounds / plain rounds - 1; goal <= 10 %), the same at equal local-training
+time (each side's training as `train_local` reports it, so that a difference in how fast the same training ran
+in a Ray actor and in this process does not count as Flower's), and whether the final metrics are equal (they must
+be: same work). Ray's start-up is reported separately, not in the overhead.
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ from fltp_flower.serverapp.run import RunState, evaluation_set
 from fltp_flower.strategies.aggregate import fedavg
 from fltp_flower.training import TrainConfig, evaluate, train_local
 
-THREADS = 2
+THREADS = 1  # one thread on each side: on a loaded machine 2 OpenMP threads can run several times slower than 1
 
 
 def simulate(config: dict[str, object], nodes: int, root: Path) -> Path:
@@ -48,7 +50,7 @@ def simulate(config: dict[str, object], nodes: int, root: Path) -> Path:
     env = {**os.environ, **QUIET_FLOWER_ENV, **own_local_superlink_env(), "FLWR_HOME": str(root / "flwr")}
     cmd = [str(Path(sys.executable).parent / "flwr"), "run", str(REPO), "--stream", "--run-config",
            run_config_arg({**config, "output-dir": str(root / "runs")}), "--federation-config",
-           f"num-supernodes={nodes} client-resources-num-cpus={THREADS}"]
+           f"num-supernodes={nodes} client-resources-num-cpus={THREADS} init-args-num-cpus={THREADS}"]
     try:
         subprocess.run(cmd, env=env, check=True, stdout=subprocess.DEVNULL)
     finally:  # the local SuperLink `flwr run` started, by PID (its environment names our FLWR_HOME)
@@ -123,13 +125,15 @@ def main() -> None:
     same = all(np.isclose(sim_metrics[k], plain_metrics[k], rtol=0, atol=1e-9) for k in ("minADE", "minFDE", "MR"))
     work = sum(len(v) for v in trained.values())
     print(f"FLTP, {args.nodes} clients, {args.rounds} rounds, {work} client trainings (E={args.local_epochs}), "
-          f"data {args.data}, {THREADS} torch threads, one ClientApp at a time")
+          f"data {args.data}, {THREADS} torch thread(s), one ClientApp at a time")
     print(f"simulation start-up (Ray, actors, data, complexity protocol): {startup_s:.1f} s  (not in the overhead)")
     print(f"rounds 1..{args.rounds}: simulation {sim_s:.1f} s, plain PyTorch loop {plain_s:.1f} s -> "
           f"overhead {sim_s / plain_s - 1:+.1%} (goal <= 10 %)")
     print(f"  of which local training (train_local, as each reports it): simulation {sim_training_s:.1f} s, plain "
           f"{plain_training_s:.1f} s; the rest (messages, scheduling, FedAvg, evaluation, checkpoints, log): "
           f"{sim_s - sim_training_s:.1f} s vs {plain_s - plain_training_s:.1f} s")
+    equal = (plain_training_s + sim_s - sim_training_s) / plain_s - 1
+    print(f"  overhead at equal local-training time: {equal:+.1%} (goal <= 10 %)")
     print(f"final minADE / minFDE: simulation {sim_metrics['minADE']:.4f} / {sim_metrics['minFDE']:.4f}, plain "
           f"{plain_metrics['minADE']:.4f} / {plain_metrics['minFDE']:.4f} -> {'same' if same else 'DIFFERENT'} work")
 
