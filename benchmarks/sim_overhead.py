@@ -36,7 +36,12 @@ from fltp_flower.clientapp.app import client_seed
 from fltp_flower.config import RunConfig
 from fltp_flower.corpus import samples
 from fltp_flower.data.complexity import TRAIN_SPLIT
-from fltp_flower.flower_processes import QUIET_FLOWER_ENV, own_local_superlink_env, run_config_arg, stop_processes_with_home
+from fltp_flower.flower_processes import (
+    QUIET_FLOWER_ENV,
+    own_local_superlink_env,
+    run_config_arg,
+    stop_processes_with_home,
+)
 from fltp_flower.recording.mcap_log import iter_log, read_log
 from fltp_flower.serverapp.run import RunState, evaluation_set
 from fltp_flower.strategies.aggregate import fedavg

@@ -40,24 +40,40 @@ def fedavg(updates: Sequence[Arrays], num_examples: Sequence[float], reference: 
     """w = Σ_c (K_c / K̃) w_c over the given (already validated) updates; non-float arrays (integer buffers)
     are taken from `reference`, never averaged. Float arrays keep the reference dtype. `num_examples` may be
     any positive weights (Hájek: K_c / π_c)."""
-    if not updates or len(updates) != len(num_examples):
+    keys = float_arrays(reference)
+    return fedavg_flat([flatten(u, keys) for u in updates], num_examples, reference, keys)
+
+
+def float_arrays(reference: Arrays) -> list[str]:
+    """The names of the floating-point arrays of `reference`, in its order: what FedAvg averages."""
+    return [key for key, ref in reference.items() if np.issubdtype(np.asarray(ref).dtype, np.floating)]
+
+
+def flatten(update: Arrays, keys: Sequence[str]) -> np.ndarray:
+    """(P,) the arrays `keys` of one update, raveled and concatenated in that order (their common dtype)."""
+    return np.concatenate([np.asarray(update[key]).ravel() for key in keys]) if keys else np.zeros(0)
+
+
+def fedavg_flat(flats: Sequence[np.ndarray], num_examples: Sequence[float], reference: Arrays,
+                keys: Sequence[str]) -> dict[str, np.ndarray]:
+    """`fedavg` of updates given as `flatten(update, keys)` vectors (P,), keys = `float_arrays(reference)`: one
+    float64 accumulation over the flat vectors, the same per-element sums as array by array."""
+    if not flats or len(flats) != len(num_examples):
         raise ValueError("fedavg needs one example count per update and at least one update")
     total = float(sum(num_examples))
     if total <= 0:
         raise ValueError(f"fedavg: total number of examples is {total}")
-    out = {key: np.array(ref, copy=True) for key, ref in reference.items()
-           if not np.issubdtype(ref.dtype, np.floating)}
-    float_keys = [key for key, ref in reference.items() if np.issubdtype(ref.dtype, np.floating)]
-    sizes = [int(np.asarray(reference[key]).size) for key in float_keys]
-    if float_keys:  # all float arrays as one flat float64 vector: the same per-element sums, ~100x fewer calls
+    out = {key: np.array(ref, copy=True) for key, ref in reference.items() if key not in set(keys)}
+    sizes = [int(np.asarray(reference[key]).size) for key in keys]
+    if keys:
         acc = np.zeros(sum(sizes), dtype=np.float64)
         term = np.empty_like(acc)
-        for update, k in zip(updates, num_examples, strict=True):
-            term[:] = np.concatenate([np.asarray(update[key]).ravel() for key in float_keys])
+        for flat, k in zip(flats, num_examples, strict=True):
+            term[:] = flat
             term *= float(k) / total
             acc += term
         offsets = np.cumsum([0, *sizes])
-        for key, lo, hi in zip(float_keys, offsets[:-1], offsets[1:], strict=True):
+        for key, lo, hi in zip(keys, offsets[:-1], offsets[1:], strict=True):
             ref = np.asarray(reference[key])
             out[key] = acc[lo:hi].reshape(ref.shape).astype(ref.dtype)
     return {key: out[key] for key in reference}

@@ -22,7 +22,7 @@ from fltp_flower import wire
 from fltp_flower.data.complexity import NormConstants
 from fltp_flower.recording.mcap_log import RoundLog
 from fltp_flower.strategies import reports as R
-from fltp_flower.strategies.aggregate import fedavg, validate_update
+from fltp_flower.strategies.aggregate import fedavg_flat, flatten, float_arrays, validate_update
 from fltp_flower.strategies.selectors import KAPPA, LOSS, NUM_EXAMPLES, BaseSelector
 from fltp_flower.strategies.selectors.inclusion import hajek_weights, inclusion
 
@@ -49,24 +49,32 @@ class ClientInfo:
 
 
 def send_and_receive(grid: Grid, messages: list[Message], timeout: float | None, poll_s: float,
-                     max_in_flight: int | None = None) -> list[Message]:
+                     max_in_flight: int | None = None,
+                     on_reply: Callable[[int, Message], None] | None = None) -> list[Message]:
     """Push `messages` and pull their replies every `poll_s` until all came or `timeout` s passed (None: no
     limit): `Grid.send_and_receive` with our own poll interval (Flower's deployment grid sleeps 3 s). With
     `max_in_flight`, at most that many are pushed and not yet answered at a time, in their order (the next is
     pushed when a reply comes): Flower's simulation engine scans every stored message for every node each
-    0.1 s, so pushing all C at once costs C² per scan."""
+    0.1 s, so pushing all C at once costs C² per scan. `on_reply(i, reply)` runs for each reply to messages[i]
+    as it is pulled (the server's per-reply work overlaps the wait for the others); the replies are then not
+    kept or returned."""
     end = None if timeout is None else time.monotonic() + timeout
-    queue = list(messages)
+    queue = list(enumerate(messages))
     limit = len(queue) if max_in_flight is None else max(1, max_in_flight)
-    pending: set[str] = set()
+    pending: dict[str, int] = {}  # message id (set by the push) -> index in `messages`
     replies: list[Message] = []
     while queue or pending:
         if queue and len(pending) < limit:
             batch, queue = queue[:limit - len(pending)], queue[limit - len(pending):]
-            pending |= set(grid.push_messages(batch))
-        got = list(grid.pull_messages(pending))
-        replies += got
-        pending -= {m.metadata.reply_to_message_id for m in got}
+            ids = list(grid.push_messages([m for _, m in batch]))
+            pending.update(zip(ids, (i for i, _ in batch), strict=True))
+        got = list(grid.pull_messages(list(pending)))
+        for reply in got:
+            index = pending.pop(reply.metadata.reply_to_message_id, None)
+            if on_reply is None:
+                replies.append(reply)
+            elif index is not None:  # handled now and not kept: its arrays are freed once on_reply is done
+                on_reply(index, reply)
         if not (queue or pending) or (end is not None and time.monotonic() >= end):
             break
         if not got or not queue:
@@ -90,8 +98,8 @@ def _simulation_cpus() -> int:
 
         if ray.is_initialized():
             return int(ray.cluster_resources().get("CPU", 0)) or (os.cpu_count() or 1)
-    except Exception:  # noqa: BLE001 - Ray absent or not reachable: this machine's count
-        pass
+    except Exception as exc:  # noqa: BLE001 - Ray absent or not reachable: this machine's count
+        log(WARNING, "Ray cluster CPUs unknown (%s); using this machine's", exc)
     return os.cpu_count() or 1
 
 
@@ -161,34 +169,43 @@ class FLTPStrategy(FedAvg):
     def _ask(
         self, grid: Grid, client_nodes: Mapping[int, int], message_type: str, content: RecordDict,
         timeout: float | None, check_id: bool = True,
-    ) -> tuple[dict[int, RecordDict], dict[int, str]]:
+        prepare: Callable[[int, RecordDict], tuple[str | None, Any]] | None = None,
+    ) -> tuple[dict[int, Any], dict[int, str]]:
         """Send `content` to each client's node; replies by client id, and a reason per client that failed
         (an error reply, no reply, or — with `check_id` — a reply without a valid client id or naming
-        another client)."""
+        another client). With `prepare(cid, content) -> (reason or None, value)`, run on each reply as it
+        arrives, `ok` holds the values and a reason moves the client to `failed`."""
         ids = sorted(client_nodes)
         messages = [Message(content, dst_node_id=client_nodes[c], message_type=message_type) for c in ids]
-        replies = (send_and_receive(grid, messages, timeout, self.poll_interval,
-                                    in_flight_limit(grid, self.max_in_flight)) if messages else [])
-        sent = {m.metadata.message_id: c for m, c in zip(messages, ids, strict=True)}
-        ok: dict[int, RecordDict] = {}
+        ok: dict[int, Any] = {}
         failed: dict[int, str] = {}
-        for reply in replies:
-            cid = sent.get(reply.metadata.reply_to_message_id)
-            if cid is None:
-                continue
+
+        def take(index: int, reply: Message) -> None:
+            cid = ids[index]
             if reply.has_error():
                 failed[cid] = f"error {reply.error.code}: {reply.error.reason}"
-                continue
+                return
             if check_id:
                 try:
                     reported = R.reply_client_id(reply.content.metric_records.get("metrics"))
                 except R.ReportError as exc:
                     failed[cid] = str(exc)
-                    continue
+                    return
                 if reported != cid:
                     failed[cid] = f"reply names client {reported}, expected {cid}"
-                    continue
-            ok[cid] = reply.content
+                    return
+            if prepare is None:
+                ok[cid] = reply.content
+                return
+            reason, value = prepare(cid, reply.content)
+            if reason is None:
+                ok[cid] = value
+            else:
+                failed[cid] = reason
+
+        if messages:
+            send_and_receive(grid, messages, timeout, self.poll_interval, in_flight_limit(grid, self.max_in_flight),
+                             on_reply=take)
         for cid in ids:
             if cid not in ok and cid not in failed:
                 failed[cid] = "no reply before the timeout"
@@ -379,19 +396,22 @@ class FLTPStrategy(FedAvg):
         cfg = ConfigRecord({**self.train_config, P.SERVER_ROUND: server_round, P.SEED: self.seed})
         content = RecordDict({"arrays": self._wire(arrays), "config": cfg})
         nodes = {c: self.clients[c].node_id for c in selected}
+        reference = {k: v.numpy() for k, v in arrays.items()}
+        float_keys = float_arrays(reference)
+
+        def prepare(cid: int, rec: RecordDict) -> tuple[str | None, Any]:
+            """As the reply arrives: its arrays decoded and checked, then kept as one flat vector."""
+            reason, update, scalars = _check_train_reply(rec, reference, self.max_update_norm,
+                                                         self.clients[cid].num_examples)
+            return reason, (None if reason else (flatten(update, float_keys), scalars))
+
         start = time.perf_counter()
-        ok, failed = self._ask(grid, nodes, P.TRAIN, content, self.query_timeout)
+        ok, failed = self._ask(grid, nodes, P.TRAIN, content, self.query_timeout, prepare=prepare)
         self.timing["train_s"] = time.perf_counter() - start
         start = time.perf_counter()
-        reference = {k: v.numpy() for k, v in arrays.items()}
         updates, counts, results, trained = [], [], [], []
-        for cid, rec in sorted(ok.items()):
-            reason, update, (loss, count, duration) = _check_train_reply(
-                rec, reference, self.max_update_norm, self.clients[cid].num_examples)
-            if reason is not None:
-                failed[cid] = reason
-                continue
-            updates.append(update)
+        for cid, (flat, (loss, count, duration)) in sorted(ok.items()):
+            updates.append(flat)
             counts.append(count)
             trained.append(cid)
             results.append({"id": cid, "loss": loss, "num_examples": count, "duration_s": duration})
@@ -404,8 +424,8 @@ class FLTPStrategy(FedAvg):
             self.timing["aggregate_s"] = time.perf_counter() - start
             return arrays
         weights = counts if pi is None else hajek_weights(counts, [pi[c] for c in trained])
-        new = ArrayRecord({k: Array(v) for k, v in fedavg(updates, weights, reference).items()})
-        self.timing["aggregate_s"] = time.perf_counter() - start  # validation, the train record, FedAvg
+        new = ArrayRecord({k: Array(v) for k, v in fedavg_flat(updates, weights, reference, float_keys).items()})
+        self.timing["aggregate_s"] = time.perf_counter() - start  # the train record and FedAvg (checks: on arrival)
         return new
 
     # --------------------------------------------------------------- the loop

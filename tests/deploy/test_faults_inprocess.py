@@ -14,7 +14,7 @@ from fltp_flower.config import RunConfig
 from fltp_flower.models.registry import model_family
 from fltp_flower.recording.mcap_log import RoundLog, read_log
 from fltp_flower.serverapp.run import build_selector
-from fltp_flower.strategies.aggregate import fedavg
+from fltp_flower.strategies.aggregate import fedavg_flat
 from fltp_flower.strategies.fltp import FLTPStrategy
 
 pytestmark = pytest.mark.slow  # ~15 s idle, ~50 s on a loaded 2-core box (data generation + 14 local trainings)
@@ -56,15 +56,14 @@ def test_faulty_updates_are_rejected_recorded_and_never_aggregated(tmp_path, mon
     family = model_family(cfg.model)
     start = ArrayRecord(family.build(dropout=cfg.dropout).state_dict())
     aggregated: list[int] = []
-    real_fedavg = fedavg
+    real_fedavg = fedavg_flat
 
-    def spy(updates, counts, reference):  # which updates reach FedAvg
-        aggregated.append(len(updates))
-        for update in updates:
-            assert all(np.all(np.isfinite(v)) for v in update.values() if np.issubdtype(v.dtype, np.floating))
-        return real_fedavg(updates, counts, reference)
+    def spy(flats, counts, reference, keys):  # which updates reach FedAvg (each a flat float vector)
+        aggregated.append(len(flats))
+        assert all(np.all(np.isfinite(flat)) for flat in flats)
+        return real_fedavg(flats, counts, reference, keys)
 
-    monkeypatch.setattr("fltp_flower.strategies.fltp.fedavg", spy)
+    monkeypatch.setattr("fltp_flower.strategies.fltp.fedavg_flat", spy)
     with RoundLog(tmp_path / "rounds.mcap") as log:
         strategy = FLTPStrategy(build_selector(cfg, NUM_PARTITIONS), seed=0, train_config={}, round_log=log,
                                 query_timeout=60, max_update_norm=MAX_NORM)

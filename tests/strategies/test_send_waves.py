@@ -7,9 +7,9 @@ import uuid
 from collections.abc import Iterable
 
 from flwr.app import Message, MetricRecord, RecordDict
+from support.grid_inprocess import set_task_identity
 
 from fltp_flower.strategies.fltp import in_flight_limit, send_and_receive
-from support.grid_inprocess import set_task_identity
 
 
 class DelayedGrid:
