@@ -7,7 +7,7 @@ import itertools
 import numpy as np
 import pytest
 
-from fltp_flower.strategies.aggregate import fedavg
+from fltp_flower.strategies.aggregate import fedavg, fedavg_flat
 from fltp_flower.strategies.selectors import (
     FLTP_NLL,
     DRDeterministic,
@@ -160,11 +160,14 @@ def test_hajek_run_records_inclusion_and_aggregates_with_k_over_pi(tmp_path, mon
 
     seen: list[tuple[list, list]] = []
 
-    def spy(updates, weights, reference):
-        seen.append((list(updates), list(weights)))
-        return fedavg(updates, weights, reference)
+    def spy(flats, weights, reference, keys):  # the updates (flat vectors) and weights that reach FedAvg
+        offsets = np.cumsum([0, *(np.asarray(reference[k]).size for k in keys)])
+        updates = [{k: flat[lo:hi].reshape(np.shape(reference[k])) for k, lo, hi in zip(keys, offsets[:-1], offsets[1:])}
+                   for flat in flats]
+        seen.append((updates, list(weights)))
+        return fedavg_flat(flats, weights, reference, keys)
 
-    monkeypatch.setattr(fltp_module, "fedavg", spy)
+    monkeypatch.setattr(fltp_module, "fedavg_flat", spy)
     with RoundLog(tmp_path / "rounds.mcap") as log:
         strategy = FLTPStrategy(build_selector(cfg, nodes), seed=cfg.seed, train_config={}, round_log=log,
                                 aggregation="hajek")
