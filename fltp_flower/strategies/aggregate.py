@@ -63,7 +63,8 @@ def fedavg_flat(flats: Sequence[np.ndarray], num_examples: Sequence[float], refe
     total = float(sum(num_examples))
     if total <= 0:
         raise ValueError(f"fedavg: total number of examples is {total}")
-    out = {key: np.array(ref, copy=True) for key, ref in reference.items() if key not in set(keys)}
+    averaged = set(keys)
+    out = {key: np.array(ref, copy=True) for key, ref in reference.items() if key not in averaged}
     sizes = [int(np.asarray(reference[key]).size) for key in keys]
     if keys:
         acc = np.zeros(sum(sizes), dtype=np.float64)
