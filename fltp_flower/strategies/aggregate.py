@@ -60,21 +60,52 @@ def fedavg_flat(flats: Sequence[np.ndarray], num_examples: Sequence[float], refe
     float64 accumulation over the flat vectors, the same per-element sums as array by array."""
     if not flats or len(flats) != len(num_examples):
         raise ValueError("fedavg needs one example count per update and at least one update")
-    total = float(sum(num_examples))
-    if total <= 0:
-        raise ValueError(f"fedavg: total number of examples is {total}")
-    averaged = set(keys)
-    out = {key: np.array(ref, copy=True) for key, ref in reference.items() if key not in averaged}
-    sizes = [int(np.asarray(reference[key]).size) for key in keys]
-    if keys:
-        acc = np.zeros(sum(sizes), dtype=np.float64)
-        term = np.empty_like(acc)
-        for flat, k in zip(flats, num_examples, strict=True):
-            term[:] = flat
-            term *= float(k) / total
-            acc += term
-        offsets = np.cumsum([0, *sizes])
-        for key, lo, hi in zip(keys, offsets[:-1], offsets[1:], strict=True):
-            ref = np.asarray(reference[key])
+    running = RunningFedAvg(reference, num_examples, keys)
+    for flat, k in zip(flats, num_examples, strict=True):
+        running.add(flat, k)
+    return running.result()
+
+
+class RunningFedAvg:
+    """FedAvg folded one update at a time, in the order the updates are added (the caller's: client-id order), so
+    that nothing but one float64 accumulator (P,) is held, however many clients train.
+
+    `expected` are the weights of every update that may come (K_c, or K_c / π_c); each added update enters as
+    (w_c / Σ expected) · w_c, exactly `fedavg_flat`'s terms, so when all expected updates come the result is bit
+    for bit `fedavg_flat` over them. When some never come, the sum is rescaled to the total weight of those that
+    did (the same average, up to rounding)."""
+
+    def __init__(self, reference: Arrays, expected: Sequence[float], keys: Sequence[str] | None = None) -> None:
+        self.reference = reference
+        self.keys = float_arrays(reference) if keys is None else list(keys)
+        self.expected_total = float(sum(expected))
+        if self.expected_total <= 0:
+            raise ValueError(f"fedavg: total number of examples is {self.expected_total}")
+        self.sizes = [int(np.asarray(reference[key]).size) for key in self.keys]
+        self.acc = np.zeros(sum(self.sizes), dtype=np.float64)
+        self._term = np.empty_like(self.acc)
+        self.total = 0.0  # weight of the updates added so far
+        self.count = 0
+
+    def add(self, flat: np.ndarray, weight: float) -> None:
+        """Fold one update, `flatten(update, keys)` (P,), with its weight."""
+        self._term[:] = flat
+        self._term *= float(weight) / self.expected_total
+        self.acc += self._term
+        self.total += weight
+        self.count += 1
+
+    def result(self) -> dict[str, np.ndarray]:
+        """The averaged model: float arrays from the sum (reference dtypes), the others from `reference`."""
+        if self.count == 0:
+            raise ValueError("fedavg needs at least one update")
+        acc = self.acc
+        if float(self.total) != self.expected_total:  # some expected updates never came
+            acc = acc * (self.expected_total / float(self.total))
+        averaged = set(self.keys)
+        out = {key: np.array(ref, copy=True) for key, ref in self.reference.items() if key not in averaged}
+        offsets = np.cumsum([0, *self.sizes])
+        for key, lo, hi in zip(self.keys, offsets[:-1], offsets[1:], strict=True):
+            ref = np.asarray(self.reference[key])
             out[key] = acc[lo:hi].reshape(ref.shape).astype(ref.dtype)
-    return {key: out[key] for key in reference}
+        return {key: out[key] for key in self.reference}

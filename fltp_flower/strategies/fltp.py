@@ -22,11 +22,12 @@ from fltp_flower import wire
 from fltp_flower.data.complexity import NormConstants
 from fltp_flower.recording.mcap_log import RoundLog
 from fltp_flower.strategies import reports as R
-from fltp_flower.strategies.aggregate import fedavg_flat, flatten, float_arrays, validate_update
+from fltp_flower.strategies.aggregate import RunningFedAvg, flatten, float_arrays, validate_update
 from fltp_flower.strategies.selectors import KAPPA, LOSS, NUM_EXAMPLES, BaseSelector
 from fltp_flower.strategies.selectors.inclusion import hajek_weights, inclusion
 
 AGGREGATIONS = ("fedavg", "hajek")
+HELD_PER_IN_FLIGHT = 4  # in-order phases (training): early replies held per message allowed in flight
 RoundHook = Callable[[int, ArrayRecord, "FLTPStrategy"], None]
 
 
@@ -50,35 +51,58 @@ class ClientInfo:
 
 def send_and_receive(grid: Grid, messages: list[Message], timeout: float | None, poll_s: float,
                      max_in_flight: int | None = None,
-                     on_reply: Callable[[int, Message], None] | None = None) -> list[Message]:
+                     on_reply: Callable[[int, Message], None] | None = None,
+                     in_order: bool = False, max_held: int | None = None) -> list[Message]:
     """Push `messages` and pull their replies every `poll_s` until all came or `timeout` s passed (None: no
     limit): `Grid.send_and_receive` with our own poll interval (Flower's deployment grid sleeps 3 s). With
     `max_in_flight`, at most that many are pushed and not yet answered at a time, in their order (the next is
     pushed when a reply comes): Flower's simulation engine scans every stored message for every node each
     0.1 s, so pushing all C at once costs C² per scan. `on_reply(i, reply)` runs for each reply to messages[i]
     as it is pulled (the server's per-reply work overlaps the wait for the others); the replies are then not
-    kept or returned."""
+    kept or returned. With `in_order`, replies are handed over (to `on_reply`, or returned) in message order: one
+    that comes early is held until those before it came; with `max_held`, no message is pushed while that many
+    are held, so at most that many replies are ever kept. At the timeout the held ones are handed over in order,
+    skipping the missing."""
     end = None if timeout is None else time.monotonic() + timeout
     queue = list(enumerate(messages))
     limit = len(queue) if max_in_flight is None else max(1, max_in_flight)
     pending: dict[str, int] = {}  # message id (set by the push) -> index in `messages`
+    held: dict[int, Message] = {}  # in_order: answered, waiting for an earlier message's reply
+    next_index = 0  # in_order: the next index to hand over
     replies: list[Message] = []
+
+    def hand_over(index: int, reply: Message) -> None:
+        if on_reply is None:
+            replies.append(reply)
+        else:  # handled now and not kept: its arrays are freed once on_reply is done
+            on_reply(index, reply)
+
     while queue or pending:
-        if queue and len(pending) < limit:
-            batch, queue = queue[:limit - len(pending)], queue[limit - len(pending):]
+        room = limit - len(pending)
+        if max_held is not None:
+            room = min(room, max(1, max_held) - len(held))
+        if queue and room > 0:
+            batch, queue = queue[:room], queue[room:]
             ids = list(grid.push_messages([m for _, m in batch]))
             pending.update(zip(ids, (i for i, _ in batch), strict=True))
         got = list(grid.pull_messages(list(pending)))
         for reply in got:
             index = pending.pop(reply.metadata.reply_to_message_id, None)
-            if on_reply is None:
-                replies.append(reply)
-            elif index is not None:  # handled now and not kept: its arrays are freed once on_reply is done
-                on_reply(index, reply)
+            if index is None:
+                continue
+            if not in_order:
+                hand_over(index, reply)
+                continue
+            held[index] = reply
+            while next_index in held:
+                hand_over(next_index, held.pop(next_index))
+                next_index += 1
         if not (queue or pending) or (end is not None and time.monotonic() >= end):
             break
         if not got or not queue:
             time.sleep(poll_s)
+    for index in sorted(held):  # after a timeout: those behind a message that never got a reply
+        hand_over(index, held.pop(index))
     return replies
 
 
@@ -169,12 +193,14 @@ class FLTPStrategy(FedAvg):
     def _ask(
         self, grid: Grid, client_nodes: Mapping[int, int], message_type: str, content: RecordDict,
         timeout: float | None, check_id: bool = True,
-        prepare: Callable[[int, RecordDict], tuple[str | None, Any]] | None = None,
+        prepare: Callable[[int, RecordDict], tuple[str | None, Any]] | None = None, in_order: bool = False,
     ) -> tuple[dict[int, Any], dict[int, str]]:
         """Send `content` to each client's node; replies by client id, and a reason per client that failed
         (an error reply, no reply, or — with `check_id` — a reply without a valid client id or naming
         another client). With `prepare(cid, content) -> (reason or None, value)`, run on each reply as it
-        arrives, `ok` holds the values and a reason moves the client to `failed`."""
+        arrives, `ok` holds the values and a reason moves the client to `failed`; with `in_order`, replies are
+        taken in client-id order (`send_and_receive`'s `in_order`), and while the number of messages in flight is
+        bounded, at most `HELD_PER_IN_FLIGHT` times that many early replies are held."""
         ids = sorted(client_nodes)
         messages = [Message(content, dst_node_id=client_nodes[c], message_type=message_type) for c in ids]
         ok: dict[int, Any] = {}
@@ -204,8 +230,10 @@ class FLTPStrategy(FedAvg):
                 failed[cid] = reason
 
         if messages:
-            send_and_receive(grid, messages, timeout, self.poll_interval, in_flight_limit(grid, self.max_in_flight),
-                             on_reply=take)
+            limit = in_flight_limit(grid, self.max_in_flight)
+            held = None if limit is None or not in_order else HELD_PER_IN_FLIGHT * limit
+            send_and_receive(grid, messages, timeout, self.poll_interval, limit, on_reply=take, in_order=in_order,
+                             max_held=held)
         for cid in ids:
             if cid not in ok and cid not in failed:
                 failed[cid] = "no reply before the timeout"
@@ -392,40 +420,44 @@ class FLTPStrategy(FedAvg):
 
     def _train(self, grid: Grid, server_round: int, arrays: ArrayRecord, selected: list[int],
                pi: Mapping[int, float] | None = None) -> ArrayRecord:
-        """Train `selected`, validate their updates, aggregate: weights K_c, or K_c / π_c with `pi` (Hájek)."""
+        """Train `selected`, validate their updates, aggregate: weights K_c, or K_c / π_c with `pi` (Hájek).
+        Each update is checked and folded into the running FedAvg as its reply is taken (in client-id order),
+        so the server holds at most `max-in-flight` replies and one accumulator, not k1 models."""
         cfg = ConfigRecord({**self.train_config, P.SERVER_ROUND: server_round, P.SEED: self.seed})
         content = RecordDict({"arrays": self._wire(arrays), "config": cfg})
         nodes = {c: self.clients[c].node_id for c in selected}
         reference = {k: v.numpy() for k, v in arrays.items()}
         float_keys = float_arrays(reference)
+        order = sorted(selected)
+        counts = [self.clients[c].num_examples for c in order]  # a reply must report the registered K_c
+        weights = dict(zip(order, counts if pi is None else hajek_weights(counts, [pi[c] for c in order]),
+                           strict=True))
+        running = RunningFedAvg(reference, [weights[c] for c in order], float_keys)
 
         def prepare(cid: int, rec: RecordDict) -> tuple[str | None, Any]:
-            """As the reply arrives: its arrays decoded and checked, then kept as one flat vector."""
+            """As the reply is taken: its arrays decoded and checked, then folded into the running FedAvg."""
             reason, update, scalars = _check_train_reply(rec, reference, self.max_update_norm,
                                                          self.clients[cid].num_examples)
-            return reason, (None if reason else (flatten(update, float_keys), scalars))
+            if reason is None:
+                running.add(flatten(update, float_keys), weights[cid])
+            return reason, (None if reason else scalars)
 
         start = time.perf_counter()
-        ok, failed = self._ask(grid, nodes, P.TRAIN, content, self.query_timeout, prepare=prepare)
+        ok, failed = self._ask(grid, nodes, P.TRAIN, content, self.query_timeout, prepare=prepare, in_order=True)
         self.timing["train_s"] = time.perf_counter() - start
         start = time.perf_counter()
-        updates, counts, results, trained = [], [], [], []
-        for cid, (flat, (loss, count, duration)) in sorted(ok.items()):
-            updates.append(flat)
-            counts.append(count)
-            trained.append(cid)
-            results.append({"id": cid, "loss": loss, "num_examples": count, "duration_s": duration})
+        results = [{"id": cid, "loss": loss, "num_examples": count, "duration_s": duration}
+                   for cid, (loss, count, duration) in sorted(ok.items())]
         self._record("/fl/round/train", {"round": server_round, "clients": results})
         self._record_failures(server_round, "train", failed)
         self.selector.observe(server_round, {LOSS: {r["id"]: r["loss"] for r in results},
                                              NUM_EXAMPLES: {r["id"]: float(r["num_examples"]) for r in results}})
-        if not updates:
+        if not results:
             log(WARNING, "round %d: no usable update; the global model is kept", server_round)
             self.timing["aggregate_s"] = time.perf_counter() - start
             return arrays
-        weights = counts if pi is None else hajek_weights(counts, [pi[c] for c in trained])
-        new = ArrayRecord({k: Array(v) for k, v in fedavg_flat(updates, weights, reference, float_keys).items()})
-        self.timing["aggregate_s"] = time.perf_counter() - start  # the train record and FedAvg (checks: on arrival)
+        new = ArrayRecord({k: Array(v) for k, v in running.result().items()})
+        self.timing["aggregate_s"] = time.perf_counter() - start  # the train record and FedAvg's result
         return new
 
     # --------------------------------------------------------------- the loop

@@ -14,7 +14,7 @@ from fltp_flower.config import RunConfig
 from fltp_flower.models.registry import model_family
 from fltp_flower.recording.mcap_log import RoundLog, read_log
 from fltp_flower.serverapp.run import build_selector
-from fltp_flower.strategies.aggregate import fedavg_flat
+from fltp_flower.strategies.aggregate import RunningFedAvg
 from fltp_flower.strategies.fltp import FLTPStrategy
 
 pytestmark = pytest.mark.slow  # ~15 s idle, ~50 s on a loaded 2-core box (data generation + 14 local trainings)
@@ -55,15 +55,15 @@ def test_faulty_updates_are_rejected_recorded_and_never_aggregated(tmp_path, mon
     grid = InProcessGrid(app, _node_configs(tmp_path), RUN_CONFIG)
     family = model_family(cfg.model)
     start = ArrayRecord(family.build(dropout=cfg.dropout).state_dict())
-    aggregated: list[int] = []
-    real_fedavg = fedavg_flat
+    folded: dict[int, int] = {}  # updates folded into each round's running FedAvg (one instance a round)
+    real_add = RunningFedAvg.add
 
-    def spy(flats, counts, reference, keys):  # which updates reach FedAvg (each a flat float vector)
-        aggregated.append(len(flats))
-        assert all(np.all(np.isfinite(flat)) for flat in flats)
-        return real_fedavg(flats, counts, reference, keys)
+    def spy(self, flat, weight):  # which updates reach FedAvg (each a flat float vector)
+        folded[id(self)] = folded.get(id(self), 0) + 1
+        assert np.all(np.isfinite(flat))
+        return real_add(self, flat, weight)
 
-    monkeypatch.setattr("fltp_flower.strategies.fltp.fedavg_flat", spy)
+    monkeypatch.setattr(RunningFedAvg, "add", spy)
     with RoundLog(tmp_path / "rounds.mcap") as log:
         strategy = FLTPStrategy(build_selector(cfg, NUM_PARTITIONS), seed=0, train_config={}, round_log=log,
                                 query_timeout=60, max_update_norm=MAX_NORM)
@@ -86,7 +86,7 @@ def test_faulty_updates_are_rejected_recorded_and_never_aggregated(tmp_path, mon
         assert set(failures[r]) == set(FAULTY)
         for cid, (_, reasons) in FAULTY.items():
             assert reasons[r] in failures[r][cid], (r, cid, failures[r][cid])
-    assert aggregated == [len(GOOD), len(GOOD)]
+    assert list(folded.values()) == [len(GOOD), len(GOOD)]
     final = result.arrays.to_torch_state_dict()
     assert set(final) == set(start.to_torch_state_dict())
     assert all(torch.isfinite(v).all() for v in final.values() if v.is_floating_point())

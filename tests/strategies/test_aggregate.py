@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fltp_flower.strategies.aggregate import fedavg, validate_update
+from fltp_flower.strategies.aggregate import RunningFedAvg, fedavg, flatten, float_arrays, validate_update
 
 REF = {"w": np.zeros((2, 2), np.float32), "b": np.zeros(3, np.float32), "steps": np.array([7], np.int64)}
 
@@ -79,3 +79,32 @@ def test_fedavg_equals_the_per_array_formula_bit_for_bit() -> None:
             acc += (float(k) / total) * u[key].astype(np.float64)
         assert out[key].dtype == r.dtype and out[key].shape == r.shape
         assert out[key].tobytes() == acc.astype(r.dtype).tobytes(), key
+
+
+def test_running_fedavg_holds_one_accumulator_and_matches_fedavg() -> None:
+    """Folded one update at a time: bit for bit `fedavg` when every expected update came (weights K_c or Hájek
+    floats); when some never came, the average of those that did (up to rounding), not a shrunken sum."""
+    rng = np.random.default_rng(5)
+    ref = {"a": rng.normal(size=(4, 3)).astype(np.float32), "n": np.array([3], np.int64),
+           "b": rng.normal(size=5).astype(np.float32)}
+    keys = float_arrays(ref)
+    updates = [{k: (v + rng.normal(size=v.shape)).astype(v.dtype) for k, v in ref.items()} for _ in range(7)]
+    for weights in ([int(x) for x in rng.integers(1, 40, 7)], [float(x) for x in rng.uniform(1, 90, 7)]):
+        running = RunningFedAvg(ref, weights, keys)
+        for u, w in zip(updates, weights, strict=True):
+            running.add(flatten(u, keys), w)
+        assert running.acc.shape == (17,)  # one float64 vector, the size of the float arrays
+        out, expected = running.result(), fedavg(updates, weights, ref)
+        assert all(out[k].tobytes() == expected[k].tobytes() for k in ref)
+        partial = RunningFedAvg(ref, weights, keys)  # clients 2 and 5 never reply
+        kept = [i for i in range(7) if i not in (2, 5)]
+        for i in kept:
+            partial.add(flatten(updates[i], keys), weights[i])
+        got, want = partial.result(), fedavg([updates[i] for i in kept], [weights[i] for i in kept], ref)
+        for k in ("a", "b"):
+            np.testing.assert_allclose(got[k], want[k], rtol=1e-6, atol=1e-6)
+        np.testing.assert_array_equal(got["n"], ref["n"])
+    with pytest.raises(ValueError, match="at least one update"):
+        RunningFedAvg(ref, [3.0], keys).result()
+    with pytest.raises(ValueError, match="total number of examples"):
+        RunningFedAvg(ref, [0], keys)

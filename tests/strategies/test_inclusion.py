@@ -7,7 +7,7 @@ import itertools
 import numpy as np
 import pytest
 
-from fltp_flower.strategies.aggregate import fedavg, fedavg_flat
+from fltp_flower.strategies.aggregate import fedavg
 from fltp_flower.strategies.selectors import (
     FLTP_NLL,
     DRDeterministic,
@@ -147,6 +147,7 @@ def test_hajek_run_records_inclusion_and_aggregates_with_k_over_pi(tmp_path, mon
     from fltp_flower.models.registry import model_family
     from fltp_flower.recording.mcap_log import RoundLog, read_log
     from fltp_flower.serverapp.run import build_selector
+    from fltp_flower.strategies.aggregate import RunningFedAvg
     from fltp_flower.strategies.fltp import FLTPStrategy
 
     monkeypatch.setenv("FLTP_DATA_HOME", str(tmp_path / "data"))
@@ -156,18 +157,17 @@ def test_hajek_run_records_inclusion_and_aggregates_with_k_over_pi(tmp_path, mon
     cfg = RunConfig.from_flower(run_config)
     grid = InProcessGrid(app, {n: {"partition-id": n, "num-partitions": nodes} for n in range(nodes)}, run_config)
     start = ArrayRecord(model_family(cfg.model).build(dropout=cfg.dropout).state_dict())
-    import fltp_flower.strategies.fltp as fltp_module
 
-    seen: list[tuple[list, list]] = []
+    flats: list[np.ndarray] = []
+    weights: list[float] = []
+    real_add = RunningFedAvg.add
 
-    def spy(flats, weights, reference, keys):  # the updates (flat vectors) and weights that reach FedAvg
-        offsets = np.cumsum([0, *(np.asarray(reference[k]).size for k in keys)])
-        updates = [{k: flat[lo:hi].reshape(np.shape(reference[k])) for k, lo, hi in zip(keys, offsets[:-1], offsets[1:])}
-                   for flat in flats]
-        seen.append((updates, list(weights)))
-        return fedavg_flat(flats, weights, reference, keys)
+    def spy(self, flat, weight):  # the updates (flat vectors) and weights folded into FedAvg, in order
+        flats.append(np.array(flat, copy=True))
+        weights.append(weight)
+        return real_add(self, flat, weight)
 
-    monkeypatch.setattr(fltp_module, "fedavg_flat", spy)
+    monkeypatch.setattr(RunningFedAvg, "add", spy)
     with RoundLog(tmp_path / "rounds.mcap") as log:
         strategy = FLTPStrategy(build_selector(cfg, nodes), seed=cfg.seed, train_config={}, round_log=log,
                                 aggregation="hajek")
@@ -192,7 +192,10 @@ def test_hajek_run_records_inclusion_and_aggregates_with_k_over_pi(tmp_path, mon
         FLTPStrategy(build_selector(cfg, nodes), seed=0, train_config={}, aggregation="median")
     trained = sorted(c["id"] for c in rec["/fl/round/train"][0]["clients"])
     counts = {c["id"]: c["num_examples"] for c in rec["/fl/round/train"][0]["clients"]}
-    (updates, weights), = seen
+    keys = [k for k, v in start.items() if np.issubdtype(v.numpy().dtype, np.floating)]
+    offsets = np.cumsum([0, *(start[k].numpy().size for k in keys)])
+    updates = [{k: flat[lo:hi].reshape(start[k].numpy().shape) for k, lo, hi in zip(keys, offsets[:-1], offsets[1:])}
+               for flat in flats]
     assert weights == pytest.approx([counts[c] / pi[c] for c in trained])  # K_c / π_c, in client-id order
     key = next(k for k, v in updates[0].items() if np.issubdtype(v.dtype, np.floating))
     hajek = sum(w * u[key].astype(np.float64) for w, u in zip(weights, updates)) / sum(weights)

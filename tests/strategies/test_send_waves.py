@@ -3,6 +3,7 @@ stored messages), against a grid whose replies come one pull after their push, a
 
 from __future__ import annotations
 
+import random
 import uuid
 from collections.abc import Iterable
 
@@ -78,3 +79,53 @@ def test_auto_limit_is_bounded_in_simulation_and_open_in_a_deployment() -> None:
     assert 2 <= in_flight_limit(InMemoryGrid(), 0) <= 2 * 1024  # type: ignore[arg-type,operator]
     assert in_flight_limit(DelayedGrid(), 5) == 5  # type: ignore[arg-type]
     assert in_flight_limit(InMemoryGrid(), -1) is None  # type: ignore[arg-type]
+
+
+class ShuffledGrid(DelayedGrid):
+    """Answers one waiting message per pull, picked at random (seeded): replies come out of order. Records, at each
+    push, how many messages were pushed and not yet handed over by the send loop (`handed` is the caller's)."""
+
+    def __init__(self, seed: int, handed: list[int], silent: Iterable[int] = ()) -> None:
+        super().__init__(silent)
+        self.rng = random.Random(seed)
+        self.handed = handed
+        self.most_outstanding = 0
+
+    def push_messages(self, messages: Iterable[Message]) -> list[str]:
+        ids = super().push_messages(messages)
+        self.most_outstanding = max(self.most_outstanding, len(self.pushed) - len(self.handed))
+        return ids
+
+    def pull_messages(self, message_ids: Iterable[str]) -> list[Message]:
+        wanted = set(message_ids)
+        got = [self._ready.pop(i) for i in list(self._ready) if i in wanted]
+        if self._waiting:
+            i = self.rng.choice(sorted(self._waiting))
+            msg = self._waiting.pop(i)
+            self._ready[i] = Message(RecordDict({"metrics": MetricRecord({"node": msg.metadata.dst_node_id})}),
+                                     reply_to=msg)
+        return got
+
+
+def test_in_order_hands_replies_over_in_message_order_holding_at_most_the_bound() -> None:
+    for seed in range(5):
+        handed: list[int] = []
+        grid = ShuffledGrid(seed, handed)
+        send_and_receive(grid, _messages(40), timeout=10.0, poll_s=0.0, max_in_flight=2,  # type: ignore[arg-type]
+                         on_reply=lambda i, r: handed.append(i), in_order=True, max_held=3)
+        assert handed == list(range(40))
+        assert grid.most_in_flight <= 2 and grid.most_outstanding <= 2 + 3  # in flight + held early, never more
+    handed = []
+    grid = ShuffledGrid(0, handed)
+    send_and_receive(grid, _messages(40), timeout=10.0, poll_s=0.0, max_in_flight=4,  # type: ignore[arg-type]
+                     on_reply=lambda i, r: handed.append(i))
+    assert sorted(handed) == list(range(40)) and handed != list(range(40))  # without it: arrival order
+
+
+def test_in_order_skips_a_message_that_never_got_a_reply_at_the_timeout() -> None:
+    handed: list[int] = []
+    grid = ShuffledGrid(1, handed, silent={101})
+    send_and_receive(grid, _messages(8), timeout=0.3, poll_s=0.001, max_in_flight=2,  # type: ignore[arg-type]
+                     on_reply=lambda i, r: handed.append(i), in_order=True, max_held=3)
+    # 1 never answers: the three behind it are held and no more is pushed until the timeout, then handed over in order
+    assert handed == [0, 2, 3, 4] and grid.pushed == [100 + i for i in range(5)]
