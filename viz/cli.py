@@ -95,6 +95,29 @@ def screenshot_cmd(
         raise typer.Exit(2) from exc
 
 
+@viz_app.command("record")
+def record_cmd(
+    weights: Path,
+    out: Path = typer.Option(Path("trained-recording"), "-o", "--out", help="folder for recording.rrd"),
+    model: str = typer.Option(None, help="the model of a plain state dict (final_model.pt), e.g. hivt-64"),
+    data: str = typer.Option("synthetic:default", help="the data the runs validated on"),
+    val_size: int = 60, seed: int = 0,
+    manifest: Path = typer.Option(None, help="take the validation set from this manifest"),
+    count: int = typer.Option(6, help="scenes to draw"),
+    strata: str = typer.Option("E,M,H", help="draw the scenes from these strata, e.g. H"),
+    label: int = typer.Option(0, help="where on the round timeline (e.g. the round the model is from)"),
+    scenes: str = typer.Option("", help="these validation scenes (seq ids, comma-separated) instead of a draw"),
+) -> None:
+    """A recording of a trained model (checkpoint or final_model.pt) on validation scenes, with its metrics
+    beside constant velocity's; open it with `fltp viz open OUT` or `fltp viz screenshot OUT`."""
+    from viz.record import record_model
+
+    path = record_model(weights, out, model=model, data=data, val_size=val_size, seed=seed, manifest=manifest,
+                        count=count, strata=[s.strip() for s in strata.split(",") if s.strip()], label=label,
+                        scenes=[s.strip() for s in scenes.split(",") if s.strip()])
+    typer.echo(f"wrote {path}")
+
+
 @viz_app.command("mcap2rrd")
 def mcap2rrd_cmd(run: Path, out: Path = typer.Option(Path("run.rrd"), "-o", "--out")) -> None:
     """RUN's MCAP round log as Rerun time series."""

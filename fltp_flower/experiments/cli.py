@@ -57,7 +57,10 @@ def list_cmd(size: str = "small") -> None:
 
 @experiment_app.command("run")
 def run_cmd(study: str, size: str = "small", seeds: str | None = SEEDS_OPTION,
-            root: Path = ROOT_OPTION, report: bool = True) -> None:
+            root: Path = ROOT_OPTION, report: bool = True,
+            keep_models: Path | None = typer.Option(None, help="keep each run's final global model (final_model.pt) "
+                                                    "under this folder, as <study>/<size>/<cell>/seed<k>-<key>.pt "
+                                                    "(outside the repository: weights are not committed)")) -> None:
     """Run the study's missing cells x seeds (finished ones, by config hash, are skipped), then its report."""
     from fltp_flower.experiments.results import write_report
     from fltp_flower.experiments.runner import run_study
@@ -66,7 +69,7 @@ def run_cmd(study: str, size: str = "small", seeds: str | None = SEEDS_OPTION,
     # `kill PID` (SIGTERM) ends the study like Ctrl-C: the run in progress is lost, its SuperLink stopped
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     try:
-        run_study(s, size, _seeds(seeds), root, echo=lambda m: typer.echo(m))
+        run_study(s, size, _seeds(seeds), root, echo=lambda m: typer.echo(m), keep_models=keep_models)
     except RuntimeError as exc:
         typer.echo(f"[experiment] stopped: {exc}", err=True)
         raise typer.Exit(1) from None

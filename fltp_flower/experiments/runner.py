@@ -85,9 +85,10 @@ def is_finished(log: Path, rounds: int) -> bool:
 
 
 def run_job(job: Job, flwr_home: Path, runs: Path, progress: Callable[[str], None], timeout_s: float,
-            base_env: Mapping[str, str] | None = None) -> None:
+            base_env: Mapping[str, str] | None = None, keep_model: Path | None = None) -> None:
     """Run one job under `flwr_home` (its local SuperLink writes run folders into `runs`); copy the round log
-    to `job.log` and delete the run folder (weights). RuntimeError naming the job when the run fails."""
+    to `job.log` (and, with `keep_model`, the final global model there) and delete the run folder (weights).
+    RuntimeError naming the job when the run fails."""
     env = {**(os.environ if base_env is None else base_env), **QUIET_FLOWER_ENV, "FLWR_HOME": str(flwr_home), "FLTP_RUNS_HOME": str(runs),
            "OMP_NUM_THREADS": "1"}
     rounds = int(job.cell.config["num-server-rounds"])
@@ -116,6 +117,10 @@ def run_job(job: Job, flwr_home: Path, runs: Path, progress: Callable[[str], Non
     data = log.read_bytes()
     job.log.parent.mkdir(parents=True, exist_ok=True)
     atomic_write(job.log, lambda f: f.write(data))
+    if keep_model is not None:
+        weights = (new[-1] / "final_model.pt").read_bytes()
+        keep_model.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write(keep_model, lambda f: f.write(weights))
     shutil.rmtree(new[-1], ignore_errors=True)
 
 
@@ -145,10 +150,11 @@ def run_central_job(job: Job, progress: Callable[[str], None], base_env: Mapping
 def run_study(study: Study, size: str, seeds: list[int] | None, root: Path,
               echo: Callable[[str], None] = print, timeout_s: float = 6 * 3600,
               flwr_home: Path | None = None, runs: Path | None = None,
-              base_env: Mapping[str, str] | None = None) -> list[Job]:
+              base_env: Mapping[str, str] | None = None, keep_models: Path | None = None) -> list[Job]:
     """Run the jobs whose logs are missing (or torn); returns every job of the study. Without `flwr_home`
     the study gets a Flower home of its own, and the local SuperLink it starts is stopped at the end (by
-    PID); with one (and its SuperLink's `runs` folder) that SuperLink is used and left running."""
+    PID); with one (and its SuperLink's `runs` folder) that SuperLink is used and left running. With
+    `keep_models`, each federated run's final global model is kept as `kept_model_path(...)` under it."""
     todo = jobs(study, size, seeds, root)
     left = [j for j in todo if not is_finished(j.log, j.cell.length)]
     echo(f"[experiment] {study.name} ({size}): {len(todo)} runs, {len(todo) - len(left)} already done")
@@ -172,7 +178,8 @@ def run_study(study: Study, size: str, seeds: list[int] | None, root: Path,
             if job.cell.central:
                 run_central_job(job, say, base_env)
             else:
-                run_job(job, home, runs_dir, say, timeout_s, base_env)
+                keep = None if keep_models is None else kept_model_path(keep_models, job, root)
+                run_job(job, home, runs_dir, say, timeout_s, base_env, keep)
             durations.append(time.monotonic() - started)
             echo(f"[experiment] done in {durations[-1]:.0f} s -> {job.log}")
     finally:
@@ -180,6 +187,12 @@ def run_study(study: Study, size: str, seeds: list[int] | None, root: Path,
             stop_processes_with_home(home)
             shutil.rmtree(scratch, ignore_errors=True)
     return todo
+
+
+def kept_model_path(keep_models: Path, job: Job, root: Path) -> Path:
+    """Where `--keep-models DIR` keeps a job's final global model: its round log's path under DIR instead of
+    the study root, `.pt` instead of `.mcap` (DIR/<study>/<size>/<cell>/seed<k>-<key>.pt)."""
+    return keep_models / job.log.relative_to(root).with_suffix(".pt")
 
 
 def _port_open(port: int) -> bool:

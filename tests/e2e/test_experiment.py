@@ -6,9 +6,10 @@ from __future__ import annotations
 
 import pandas as pd
 import pytest
+import torch
 
 from fltp_flower.experiments.results import write_report
-from fltp_flower.experiments.runner import is_finished, jobs, run_study
+from fltp_flower.experiments.runner import is_finished, jobs, kept_model_path, run_study
 from fltp_flower.experiments.studies import get_study
 
 pytestmark = pytest.mark.slow
@@ -18,9 +19,14 @@ def test_smoke_study_runs_skips_finished_cells_and_rebuilds_its_report(flower, t
     study = get_study("smoke")
     root = tmp_path / "experiments"
     said: list[str] = []
+    models = tmp_path / "models"
     todo = run_study(study, "smoke", None, root, echo=said.append, flwr_home=flower.flwr_home,
-                     runs=flower.runs_home, base_env=flower.env)
+                     runs=flower.runs_home, base_env=flower.env, keep_models=models)
     assert len(todo) == 3 and all(is_finished(j.log, j.cell.length) for j in todo)
+    kept = sorted(models.rglob("*.pt"))  # --keep-models: each federated run's final model, beside no other file
+    assert kept == sorted(kept_model_path(models, j, root) for j in todo if not j.cell.central)
+    state = torch.load(kept[0], map_location="cpu", weights_only=True)  # a state dict, as final_model.pt
+    assert len(state) > 50 and all(torch.is_tensor(v) for v in state.values())
     assert any("flwr run" in line and "strategy=\"fltp-dr\"" in line for line in said)  # the reproducible command
     assert any("round 2/2" in line for line in said)
     assert not list(flower.runs_home.glob("*/final_model.pt"))  # weights are not kept
