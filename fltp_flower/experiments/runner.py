@@ -84,6 +84,26 @@ def is_finished(log: Path, rounds: int) -> bool:
     return any(int(m.get("round", -1)) == rounds for m in topics.get("/fl/round/eval", []))
 
 
+def same_run_elsewhere(job: Job, root: Path) -> Path | None:
+    """A finished log of exactly this run in another cell or study under `root` (same config hash, file name and
+    size folder; its logged run config agrees with the job's on every key the job sets, and it has C clients), so
+    that a run shared by several studies — e.g. FLTP at the base config in `fl-vs-local`, `complexity-grid` and
+    `beyond` — is trained once. None when there is none."""
+    if job.cell.central:
+        return None
+    size = job.log.parent.parent.name
+    wanted = job.cell.run_config(job.seed)
+    for other in sorted(root.glob(f"*/{size}/*/{job.log.name}")):
+        if other == job.log or not is_finished(other, job.cell.length):
+            continue
+        topics = read_run_log(other)
+        logged = topics["/fl/run"][0].get("config", {})
+        clients = [c for m in topics.get("/fl/clients", []) for c in m.get("clients", [])]
+        if all(logged.get(k, v) == v for k, v in wanted.items()) and len(clients) == job.cell.clients:
+            return other
+    return None
+
+
 def run_job(job: Job, flwr_home: Path, runs: Path, progress: Callable[[str], None], timeout_s: float,
             base_env: Mapping[str, str] | None = None, keep_model: Path | None = None) -> None:
     """Run one job under `flwr_home` (its local SuperLink writes run folders into `runs`); copy the round log
@@ -158,6 +178,15 @@ def run_study(study: Study, size: str, seeds: list[int] | None, root: Path,
     todo = jobs(study, size, seeds, root)
     left = [j for j in todo if not is_finished(j.log, j.cell.length)]
     echo(f"[experiment] {study.name} ({size}): {len(todo)} runs, {len(todo) - len(left)} already done")
+    for job in list(left):
+        same = same_run_elsewhere(job, root)
+        if same is not None:
+            data = same.read_bytes()
+            job.log.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write(job.log, lambda f, d=data: f.write(d))
+            left.remove(job)
+            echo(f"[experiment] {job.cell.name} seed {job.seed}: the same run as {same.relative_to(root)}; its log "
+                 "reused")
     if not left:
         return todo
     own = flwr_home is None

@@ -141,7 +141,8 @@ def _nu(size: str) -> list[tuple[str, dict[str, Any]]]:
 
 
 def _complexity_grid(size: str) -> list[tuple[str, dict[str, Any]]]:
-    return [(f"train-{s}", {"strategy": "fltp", "mixture": mix})
+    # "mixed" is the plain config (no mixture key), so that it is the same run as FLTP in fl-vs-local and beyond
+    return [(f"train-{s}", {"strategy": "fltp", **({"mixture": mix} if mix else {})})
             for s, mix in (("E", "0,0,1"), ("M", "0,1,0"), ("H", "1,0,0"), ("mixed", ""))]
 
 

@@ -1,0 +1,59 @@
+"""A run shared by several studies is trained once: `run` takes its finished log from another study when the
+config hash, size, run config and number of clients all agree, and trains it otherwise."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from fltp_flower.experiments.runner import jobs, run_study, same_run_elsewhere
+from fltp_flower.experiments.studies import STUDIES, Study
+from fltp_flower.recording.mcap_log import RoundLog
+
+
+def _finished_log(path: Path, config: dict, clients: int, rounds: int) -> None:
+    with RoundLog(path) as log:
+        log.log("/fl/run", {"config": {**config, "output-dir": "", "max-staleness": 0}, "versions": {},
+                            "seed": config["seed"]})
+        log.log("/fl/clients", {"clients": [{"id": c, "num_examples": 5, "kappa_mean": 1.0, "city": "MIA"}
+                                            for c in range(clients)]})
+        for r in range(0, rounds + 1, 4):
+            log.log("/fl/round/eval", {"round": r, "metrics": {"minADE": 5.0 - 0.1 * r}})
+
+
+def test_the_plain_fltp_and_fltp_dr_cells_are_one_run_each_across_studies() -> None:
+    keys: dict[str, list[str]] = {}
+    for study in STUDIES.values():
+        if "small" in study.sizes:
+            for cell in study.cells("small"):
+                if not cell.central:
+                    keys.setdefault(cell.key(1), []).append(f"{study.name}/{cell.name}")
+    shared = sorted(sorted(v) for v in keys.values() if len(v) > 1)
+    assert shared == [["beyond/fltp-dr", "f1/f1-0.3", "nu/nu-1"],
+                      ["beyond/random", "complexity-grid/train-mixed", "fl-vs-local/fltp"]]
+
+
+def test_a_finished_log_of_the_same_run_is_reused_and_a_different_one_is_not(tmp_path: Path) -> None:
+    root = tmp_path / "experiments"
+    source = jobs(STUDIES["fl-vs-local"], "small", [1], root)[0]  # the FLTP cell
+    source.log.parent.mkdir(parents=True)
+    _finished_log(source.log, source.cell.run_config(1), source.cell.clients, source.cell.length)
+    mini = Study("mini", "", lambda size: [("random", {"strategy": "fltp"})], "random")
+    (job,) = jobs(mini, "small", [1], root)
+    assert same_run_elsewhere(job, root) == source.log
+    said: list[str] = []
+    run_study(mini, "small", [1], root, echo=said.append)  # nothing to train: no SuperLink is started
+    assert job.log.read_bytes() == source.log.read_bytes()
+    assert any("its log reused" in line and "fl-vs-local/small/fltp" in line for line in said)
+
+    other = jobs(Study("mini2", "", lambda size: [("fltp-dr", {"strategy": "fltp-dr"})], "fltp-dr"), "small",
+                 [1], root)[0]
+    assert same_run_elsewhere(other, root) is None  # another config: another hash
+    fake = root / "elsewhere" / "small" / "x" / other.log.name  # same file name, but the log disagrees
+    fake.parent.mkdir(parents=True)
+    _finished_log(fake, {**other.cell.run_config(1), "strategy": "fltp"}, other.cell.clients, other.cell.length)
+    assert same_run_elsewhere(other, root) is None
+    fake.unlink()
+    _finished_log(fake, other.cell.run_config(1), other.cell.clients - 1, other.cell.length)  # other C
+    assert same_run_elsewhere(other, root) is None
+    _finished_log(fake, other.cell.run_config(1), other.cell.clients, other.cell.length - 4)  # not finished
+    assert same_run_elsewhere(other, root) is None
