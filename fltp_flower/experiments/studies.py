@@ -3,7 +3,8 @@
 A study is a list of cells; a cell is a plain `flwr run .` run config (plus the federation's number of
 SuperNodes), run once per seed. `small` is made for a 2-core CPU machine, `paper` has the paper's settings
 (C = 100, E = 4, B = 32, R = 250). Every cell of a study shares the seed's partition and initial model, so
-methods compare paired, seed by seed.
+methods compare paired, seed by seed. Seeds: 1, 2, 3 at `paper`; at `small` the headline study `selection` has
+1, 2, 3 and the others 1, 2 (the compute of this 2-core machine; `--seeds` runs more).
 """
 
 from __future__ import annotations
@@ -74,7 +75,7 @@ class Study:
     grid: Callable[[str], list[tuple[str, dict[str, Any]]]]
     reference: str
     sizes: tuple[str, ...] = SIZES
-    seeds: dict[str, tuple[int, ...]] = field(default_factory=lambda: {"small": (1, 2, 3), "paper": (1, 2, 3)})
+    seeds: dict[str, tuple[int, ...]] = field(default_factory=lambda: {"small": (1, 2), "paper": (1, 2, 3)})
 
     def reference_of(self, cell: str, names: list[str]) -> str:
         """The cell `cell` is compared with (see the class docstring)."""
@@ -165,7 +166,8 @@ STUDIES: dict[str, Study] = {s.name: s for s in (
           "it, on the same validation set (paper Table 'Performance on Argoverse Validation Set')", _fl_vs_local,
           "fltp"),
     Study("selection", "Random, High Loss, FLTP-NLL, High Rank + Random, FLTP-DR at several α (paper Table "
-          "'Performance comparison across selection methods')", _selection, "random"),
+          "'Performance comparison across selection methods')", _selection, "random",
+          seeds={"small": (1, 2, 3), "paper": (1, 2, 3)}),
     Study("uncertainty", "FLTP vs FLTP-NLL / FLTP-AU at two f2 (paper Table 'Performance on Argoverse "
           "Validation Set')", _uncertainty, "fltp"),
     Study("mixture", "training mixture Mix(p_H, p_M, p_E) (paper Table 'Consolidated', Panel A)", _mixture,
