@@ -79,7 +79,7 @@ class RunningFedAvg:
         self.reference = reference
         self.keys = float_arrays(reference) if keys is None else list(keys)
         self.expected_total = float(sum(expected))
-        if self.expected_total <= 0:
+        if len(expected) and self.expected_total <= 0:  # none expected (nobody selected): nothing will be added
             raise ValueError(f"fedavg: total number of examples is {self.expected_total}")
         self.sizes = [int(np.asarray(reference[key]).size) for key in self.keys]
         self.acc = np.zeros(sum(self.sizes), dtype=np.float64)

@@ -422,7 +422,7 @@ class FLTPStrategy(FedAvg):
                pi: Mapping[int, float] | None = None) -> ArrayRecord:
         """Train `selected`, validate their updates, aggregate: weights K_c, or K_c / π_c with `pi` (Hájek).
         Each update is checked and folded into the running FedAvg as its reply is taken (in client-id order),
-        so the server holds at most `max-in-flight` replies and one accumulator, not k1 models."""
+        so the server holds one accumulator and at most `HELD_PER_IN_FLIGHT` × `max-in-flight` replies, not k1 models."""
         cfg = ConfigRecord({**self.train_config, P.SERVER_ROUND: server_round, P.SEED: self.seed})
         content = RecordDict({"arrays": self._wire(arrays), "config": cfg})
         nodes = {c: self.clients[c].node_id for c in selected}

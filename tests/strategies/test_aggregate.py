@@ -108,3 +108,5 @@ def test_running_fedavg_holds_one_accumulator_and_matches_fedavg() -> None:
         RunningFedAvg(ref, [3.0], keys).result()
     with pytest.raises(ValueError, match="total number of examples"):
         RunningFedAvg(ref, [0], keys)
+    with pytest.raises(ValueError, match="at least one update"):  # nobody selected: nothing expected or added
+        RunningFedAvg(ref, [], keys).result()

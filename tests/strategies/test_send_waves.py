@@ -129,3 +129,20 @@ def test_in_order_skips_a_message_that_never_got_a_reply_at_the_timeout() -> Non
                      on_reply=lambda i, r: handed.append(i), in_order=True, max_held=3)
     # 1 never answers: the three behind it are held and no more is pushed until the timeout, then handed over in order
     assert handed == [0, 2, 3, 4] and grid.pushed == [100 + i for i in range(5)]
+
+
+def test_a_round_that_trains_nobody_keeps_the_global_model() -> None:
+    """The running FedAvg of an empty selection (no client online to pick) sends nothing and keeps the model."""
+    import numpy as np
+    from flwr.app import Array, ArrayRecord
+
+    from fltp_flower.config import RunConfig
+    from fltp_flower.serverapp.run import build_selector
+    from fltp_flower.strategies.fltp import FLTPStrategy
+
+    cfg = RunConfig.from_flower({"strategy": "fltp"})
+    strategy = FLTPStrategy(build_selector(cfg, 4), seed=0, train_config={})
+    arrays = ArrayRecord({"w": Array(np.ones((2, 3), np.float32))})
+    grid = DelayedGrid()
+    assert strategy._train(grid, 1, arrays, []) is arrays  # type: ignore[arg-type]
+    assert grid.pushed == []
