@@ -3,6 +3,8 @@ pull-outs exist, lane changes are smooth. Checked with code independent of the s
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -97,7 +99,7 @@ def test_vehicles_move_continuously_and_enter_along_their_lane(run):
     """Between two steps no vehicle jumps (its uid keeps one body; a freed slot is not refilled at once), and a
     vehicle's heading is its direction of motion or, standing or just entered, its lane's direction."""
     _, net, _, steps = run
-    for a, b in zip(steps[:-1], steps[1:]):
+    for a, b in itertools.pairwise(steps):
         _, ia, ib = np.intersect1d(a["uid"], b["uid"], return_indices=True)
         step = np.linalg.norm(b["xy"][ib] - a["xy"][ia], axis=1)
         assert step.max(initial=0.0) < 2.6  # 20 m/s at most, plus a lateral shift
@@ -127,7 +129,7 @@ def test_conflict_zones_are_held_by_one_side_at_a_time(run):
 
 
 def test_parked_cars_stand_at_the_kerb_and_some_pull_out(run):
-    _, net, traffic, steps = run
+    _, net, _, steps = run
     parked_share = np.mean([st["parked"].mean() for st in steps])
     assert 0.2 < parked_share < 0.8
     first, last = steps[0], steps[-1]
@@ -146,7 +148,7 @@ def test_lane_changes_move_sideways_smoothly(run):
     """The lateral offset of every moving vehicle changes by at most a few cm per step (no jumps, no kinks)."""
     _, _, _, steps = run
     jumps = []
-    for a, b in zip(steps[:-1], steps[1:]):
+    for a, b in itertools.pairwise(steps):
         _, ia, ib = np.intersect1d(a["uid"], b["uid"], return_indices=True)
         keep = ~a["parked"][ia] & ~b["parked"][ib] & (a["lane"][ia] == b["lane"][ib])
         jumps.append(np.abs(b["shift"][ib] - a["shift"][ia])[keep])

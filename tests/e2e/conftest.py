@@ -53,7 +53,7 @@ class FlowerRunner:
     def run(self, num_supernodes: int, timeout: float = 600, **run_config: object) -> tuple[Path, str]:
         before = set(self.runs_home.glob("*")) if self.runs_home.exists() else set()
         cmd = self.command(num_supernodes, **run_config)
-        proc = subprocess.run(cmd, env=self.env, capture_output=True, text=True, timeout=timeout)
+        proc = subprocess.run(cmd, env=self.env, capture_output=True, text=True, timeout=timeout, check=False)
         log = proc.stdout + proc.stderr
         assert proc.returncode == 0, log[-4000:]
         if run_config.get("resume"):  # a resumed run writes into the folder it resumes

@@ -11,9 +11,9 @@ import torch
 from fltp_flower.data.errors import DataError
 from fltp_flower.data.scene import LaneMap, Scene
 from fltp_flower.models.hpnet.features import augment, collate_hpnet, hpnet_sample, target_future
+from fltp_flower.models.hpnet.geometry import STABLE_ANGLE_CUT_EPS
 from fltp_flower.models.hpnet.loss import hpnet_loss, predict_mask
 from fltp_flower.models.hpnet.map_encoder import reachable_edges
-from fltp_flower.models.hpnet.geometry import STABLE_ANGLE_CUT_EPS
 from fltp_flower.models.hpnet.model import HPNet, hpnet_official, hpnet_small
 
 torch.set_num_threads(1)

@@ -60,7 +60,7 @@ os.kill(os.getpid(), signal.SIGKILL)
 
 def test_killed_run_keeps_every_flushed_round(tmp_path: Path) -> None:
     path = tmp_path / "torn.mcap"
-    proc = subprocess.run([sys.executable, "-c", _KILLED_WRITER, str(path)], env=os.environ.copy())
+    proc = subprocess.run([sys.executable, "-c", _KILLED_WRITER, str(path)], env=os.environ.copy(), check=False)
     assert proc.returncode == -signal.SIGKILL
     got = read_log(path)
     assert got.get("__torn__") == [{}]

@@ -112,7 +112,7 @@ def test_in_order_hands_replies_over_in_message_order_holding_at_most_the_bound(
         handed: list[int] = []
         grid = ShuffledGrid(seed, handed)
         send_and_receive(grid, _messages(40), timeout=10.0, poll_s=0.0, max_in_flight=2,  # type: ignore[arg-type]
-                         on_reply=lambda i, r: handed.append(i), in_order=True, max_held=3)
+                         on_reply=lambda i, r, got=handed: got.append(i), in_order=True, max_held=3)
         assert handed == list(range(40))
         assert grid.most_in_flight <= 2 and grid.most_outstanding <= 2 + 3  # in flight + held early, never more
     handed = []
