@@ -1,11 +1,12 @@
-"""A run shared by several studies is trained once: `run` takes its finished log from another study when the
-config hash, size, run config and number of clients all agree, and trains it otherwise."""
+"""The study runner: a run shared by several studies is trained once (its finished log taken from another study when
+config hash, size, run config and number of clients all agree; trained otherwise), and Ray is told of enough CPUs
+for every selected client to train at once."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from fltp_flower.experiments.runner import jobs, run_study, same_run_elsewhere
+from fltp_flower.experiments.runner import jobs, ray_cpus, run_study, same_run_elsewhere
 from fltp_flower.experiments.studies import STUDIES, Study
 from fltp_flower.recording.mcap_log import RoundLog
 
@@ -57,3 +58,11 @@ def test_a_finished_log_of_the_same_run_is_reused_and_a_different_one_is_not(tmp
     assert same_run_elsewhere(other, root) is None
     _finished_log(fake, other.cell.run_config(1), other.cell.clients, other.cell.length - 4)  # not finished
     assert same_run_elsewhere(other, root) is None
+
+
+def test_ray_is_told_of_enough_cpus_for_all_selected_clients_to_train_at_once(tmp_path: Path) -> None:
+    (job,) = [j for j in jobs(STUDIES["selection"], "small", [1], tmp_path) if j.cell.name == "random/alpha0.1"]
+    assert ray_cpus(job.cell, cores=2) == 3  # k1 = 3 of C = 10 on 2 cores
+    assert ray_cpus(job.cell, cores=16) == 16
+    federation = job.command()[job.command().index("--federation-config") + 1]
+    assert federation == f"num-supernodes=10 client-resources-num-cpus=1 init-args-num-cpus={ray_cpus(job.cell)}"

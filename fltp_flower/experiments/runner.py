@@ -52,7 +52,18 @@ class Job:
             return cmd + (["--client", str(c["client"])] if "client" in c else [])
         return [str(Path(sys.executable).parent / "flwr"), "run", str(app), "--stream",
                 "--run-config", run_config_arg(self.cell.run_config(self.seed)),
-                "--federation-config", f"num-supernodes={self.cell.clients} client-resources-num-cpus=1"]
+                "--federation-config", f"num-supernodes={self.cell.clients} client-resources-num-cpus=1 "
+                                       f"init-args-num-cpus={ray_cpus(self.cell)}"]
+
+
+def ray_cpus(cell: Cell, cores: int | None = None) -> int:
+    """CPUs the simulation's Ray is told of: this machine's cores, or k1 when more clients train a round, so that
+    all k1 train at once (1 thread each, sharing the cores) instead of the last waiting while a core idles. The
+    result does not change (seeded clients, FedAvg in client-id order; benchmarks/client_cpus.py checks it)."""
+    from fltp_flower.strategies.selectors.base import num_selected
+
+    k1 = num_selected(float(cell.config["f1"]), cell.clients)
+    return max(cores or os.cpu_count() or 1, k1)
 
 
 def jobs(study: Study, size: str, seeds: list[int] | None, root: Path) -> list[Job]:
