@@ -9,11 +9,17 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from fltp_flower.data.errors import DataError
 
+if TYPE_CHECKING:
+    import torch
 
-def load_weights(path: Path, model: str | None) -> tuple[object, object]:
+    from fltp_flower.models.registry import ModelFamily
+
+
+def load_weights(path: Path, model: str | None) -> tuple[ModelFamily, torch.nn.Module]:
     """(family, model) from an fltp checkpoint (it names its model) or a plain state dict (`model` names it).
     DataError naming the file when it is unreadable, names no model, or the weights do not fit."""
     from fltp_flower.central import fit_weights, load_checkpoint, read_checkpoint_file

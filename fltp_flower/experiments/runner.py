@@ -52,8 +52,8 @@ class Job:
             return cmd + (["--client", str(c["client"])] if "client" in c else [])
         return [str(Path(sys.executable).parent / "flwr"), "run", str(app), "--stream",
                 "--run-config", run_config_arg(self.cell.run_config(self.seed)),
-                "--federation-config", f"num-supernodes={self.cell.clients} client-resources-num-cpus=1 "
-                                       f"init-args-num-cpus={ray_cpus(self.cell)}"]
+                "--federation-config", (f"num-supernodes={self.cell.clients} client-resources-num-cpus=1 "
+                                        f"init-args-num-cpus={ray_cpus(self.cell)}")]
 
 
 def ray_cpus(cell: Cell, cores: int | None = None) -> int:
