@@ -156,6 +156,22 @@ def _central_data(data: str, manifest: Path | None, client: int | None, val_size
     return corpus, train_ids, [p[0] for p in pairs], [p[1] for p in pairs]
 
 
+def model_and_cv_metrics(corpus, family, model, val_ids: list[str], strata: list[str], batch_size: int = 32
+                         ) -> tuple[dict[str, float], dict[str, float], list[dict], list[str]]:
+    """(the model's metrics, constant velocity's, the model's validation samples, their strata) on the validation
+    scenes `val_ids` (a bad file left out); constant velocity reads HiVT's fields, so it gets HiVT samples."""
+    from fltp_flower.corpus import validation_samples
+    from fltp_flower.evaluation import constant_velocity_metrics
+    from fltp_flower.models.registry import model_family
+    from fltp_flower.training import evaluate
+
+    val, val_strata = validation_samples(corpus, family, val_ids, strata)
+    cv_val, cv_strata = ((val, val_strata) if family.name.startswith("hivt")
+                         else validation_samples(corpus, model_family("hivt-64"), val_ids, strata))
+    return (evaluate(family, model, val, batch_size, val_strata), constant_velocity_metrics(cv_val, cv_strata),
+            val, val_strata)
+
+
 @app.command("train-central")
 def train_central_cmd(
     data: str = typer.Option("synthetic:default", help=DATA_HELP), model: str = "hivt-64", epochs: int = 8,
@@ -189,19 +205,12 @@ def evaluate_cmd(checkpoint: Path, data: str = typer.Option("synthetic:default",
     """Metrics of a checkpoint on the fixed mixed validation set, overall and per E/M/H stratum, beside the
     constant-velocity baseline."""
     from fltp_flower.central import load_checkpoint
-    from fltp_flower.corpus import validation_samples
-    from fltp_flower.evaluation import constant_velocity_metrics
     from fltp_flower.models.registry import model_family
-    from fltp_flower.training import evaluate
 
     family, model = load_checkpoint(checkpoint, model_family)
     corpus, _, val_ids, strata = _central_data(data, manifest, None, val_size, seed)
-    val, val_strata = validation_samples(corpus, family, val_ids, strata)
-    hivt = model_family("hivt-64")  # constant velocity reads HiVT's fields
-    cv, cv_strata = (val, val_strata) if family.name.startswith("hivt") else validation_samples(corpus, hivt, val_ids,
-                                                                                                strata)
-    rows = {"model": evaluate(family, model, val, batch_size, val_strata),
-            "constant-velocity": constant_velocity_metrics(cv, cv_strata)}
+    metrics, cv, _, _ = model_and_cv_metrics(corpus, family, model, val_ids, strata, batch_size)
+    rows = {"model": metrics, "constant-velocity": cv}
     import pandas as pd
 
     typer.echo(pd.DataFrame(rows).round(4).to_string())

@@ -11,6 +11,11 @@ viz_app = typer.Typer(
 )
 
 
+def _names(text: str) -> list[str]:
+    """The non-empty, stripped items of a comma-separated option."""
+    return [x.strip() for x in text.split(",") if x.strip()]
+
+
 def _ints(text: str) -> list[int]:
     try:
         return [int(x) for x in text.split(",") if x.strip()]
@@ -113,8 +118,7 @@ def record_cmd(
     from viz.record import record_model
 
     path = record_model(weights, out, model=model, data=data, val_size=val_size, seed=seed, manifest=manifest,
-                        count=count, strata=[s.strip() for s in strata.split(",") if s.strip()], label=label,
-                        scenes=[s.strip() for s in scenes.split(",") if s.strip()])
+                        count=count, strata=_names(strata), label=label, scenes=_names(scenes))
     typer.echo(f"wrote {path}")
 
 

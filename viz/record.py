@@ -44,17 +44,13 @@ def record_model(weights: Path, out: Path, *, model: str | None, data: str, val_
     `seed`, as a run's recording picks them) or the validation scenes named in `scenes` (seq ids, in that
     order), the model's predicted modes at time `label` on the round timeline, and its metrics and constant
     velocity's (`cv/…`) as the metric panels' points there."""
-    from fltp_flower.cli import _central_data
-    from fltp_flower.corpus import validation_samples
-    from fltp_flower.evaluation import constant_velocity_metrics
-    from fltp_flower.models.registry import model_family
+    from fltp_flower.cli import _central_data, model_and_cv_metrics
     from fltp_flower.recording.rerun_log import RerunRecorder, record_round
     from fltp_flower.recording.rerun_scenes import pick_scenes, scene_view_from_sample
-    from fltp_flower.training import evaluate
 
     family, net = load_weights(weights, model)
     corpus, _, val_ids, val_strata = _central_data(data, manifest, None, val_size, seed)
-    val, kept_strata = validation_samples(corpus, family, val_ids, val_strata)
+    metrics, cv, val, kept_strata = model_and_cv_metrics(corpus, family, net, val_ids, val_strata)
     if scenes:
         index = {str(s["seq_id"]): i for i, s in enumerate(val)}
         missing = [s for s in scenes if s not in index]
@@ -68,11 +64,6 @@ def record_model(weights: Path, out: Path, *, model: str | None, data: str, val_
             raise DataError(Path(data), f"no validation scene in strata {list(strata)}")
         picked = [wanted[i] for i in pick_scenes([val[i] for i in wanted], [kept_strata[i] for i in wanted],
                                                  count, seed)]
-    metrics = evaluate(family, net, val, 32, kept_strata)
-    hivt = model_family("hivt-64")  # constant velocity reads HiVT's fields
-    cv_val, cv_strata = ((val, kept_strata) if family.name.startswith("hivt")
-                         else validation_samples(corpus, hivt, val_ids, val_strata))
-    cv = constant_velocity_metrics(cv_val, cv_strata)
     views = [scene_view_from_sample(val[i], kept_strata[i]) for i in picked]
     recorder = RerunRecorder(out / "recording.rrd", views, recording_id=f"{weights.stem}-{label}")
     try:

@@ -145,14 +145,17 @@ def run_job(job: Job, flwr_home: Path, runs: Path, progress: Callable[[str], Non
     if proc.returncode != 0 or log is None or not is_finished(log, rounds):
         raise RuntimeError(f"{job.cell.name} seed {job.seed}: the run failed (exit {proc.returncode}, run folder "
                            f"{new[-1] if new else 'none'}); last output:\n" + "\n".join(tail))
-    data = log.read_bytes()
-    job.log.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write(job.log, lambda f: f.write(data))
+    copy_atomic(log, job.log)
     if keep_model is not None:
-        weights = (new[-1] / "final_model.pt").read_bytes()
-        keep_model.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write(keep_model, lambda f: f.write(weights))
+        copy_atomic(new[-1] / "final_model.pt", keep_model)
     shutil.rmtree(new[-1], ignore_errors=True)
+
+
+def copy_atomic(src: Path, dst: Path) -> None:
+    """`src`'s bytes to `dst` (folders made), written atomically: `dst` is whole or absent."""
+    data = src.read_bytes()
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write(dst, lambda f: f.write(data))
 
 
 def run_central_job(job: Job, progress: Callable[[str], None], base_env: Mapping[str, str] | None = None) -> None:
@@ -192,9 +195,7 @@ def run_study(study: Study, size: str, seeds: list[int] | None, root: Path,
     for job in list(left):
         same = same_run_elsewhere(job, root)
         if same is not None:
-            data = same.read_bytes()
-            job.log.parent.mkdir(parents=True, exist_ok=True)
-            atomic_write(job.log, lambda f, d=data: f.write(d))
+            copy_atomic(same, job.log)
             left.remove(job)
             echo(f"[experiment] {job.cell.name} seed {job.seed}: the same run as {same.relative_to(root)}; its log "
                  "reused")

@@ -71,7 +71,7 @@ class RunningFedAvg:
     that nothing but one float64 accumulator (P,) is held, however many clients train.
 
     `expected` are the weights of every update that may come (K_c, or K_c / π_c); each added update enters as
-    (w_c / Σ expected) · w_c, exactly `fedavg_flat`'s terms, so when all expected updates come the result is bit
+    (w_c / Σ expected) · x_c (x_c its flat vector), exactly `fedavg_flat`'s terms, so when all expected updates come the result is bit
     for bit `fedavg_flat` over them. When some never come, the sum is rescaled to the total weight of those that
     did (the same average, up to rounding)."""
 
