@@ -131,7 +131,7 @@ def realism(source: str = typer.Argument(..., help="'synthetic:<preset>[:<seed>]
                f"{report.seconds:.1f} s", err=True)
 
 
-def _central_data(data: str, manifest: Path | None, client: int | None, val_size: int, seed: int):
+def central_data(data: str, manifest: Path | None, client: int | None, val_size: int, seed: int):
     """(corpus, train ids, validation ids, their strata): one client's partition of a manifest, or the whole
     training split; the validation set is the manifest's or, without one, the very set a federated run with
     this `seed` and `val_size` validates on (`run_validation`, as in its manifest)."""
@@ -190,7 +190,7 @@ def train_central_cmd(
 
     if threads:
         torch.set_num_threads(threads)
-    corpus, train_ids, val_ids, strata = _central_data(data, manifest, client, val_size, seed)
+    corpus, train_ids, val_ids, strata = central_data(data, manifest, client, val_size, seed)
     family = model_family(model)
     train = samples(corpus, family, train_ids, "train", progress=True)
     val, strata = validation_samples(corpus, family, val_ids, strata)
@@ -208,7 +208,7 @@ def evaluate_cmd(checkpoint: Path, data: str = typer.Option("synthetic:default",
     from fltp_flower.models.registry import model_family
 
     family, model = load_checkpoint(checkpoint, model_family)
-    corpus, _, val_ids, strata = _central_data(data, manifest, None, val_size, seed)
+    corpus, _, val_ids, strata = central_data(data, manifest, None, val_size, seed)
     metrics, cv, _, _ = model_and_cv_metrics(corpus, family, model, val_ids, strata, batch_size)
     rows = {"model": metrics, "constant-velocity": cv}
     import pandas as pd

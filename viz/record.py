@@ -44,12 +44,12 @@ def record_model(weights: Path, out: Path, *, model: str | None, data: str, val_
     `seed`, as a run's recording picks them) or the validation scenes named in `scenes` (seq ids, in that
     order), the model's predicted modes at time `label` on the round timeline, and its metrics and constant
     velocity's (`cv/…`) as the metric panels' points there."""
-    from fltp_flower.cli import _central_data, model_and_cv_metrics
+    from fltp_flower.cli import central_data, model_and_cv_metrics
     from fltp_flower.recording.rerun_log import RerunRecorder, record_round
     from fltp_flower.recording.rerun_scenes import pick_scenes, scene_view_from_sample
 
     family, net = load_weights(weights, model)
-    corpus, _, val_ids, val_strata = _central_data(data, manifest, None, val_size, seed)
+    corpus, _, val_ids, val_strata = central_data(data, manifest, None, val_size, seed)
     metrics, cv, val, kept_strata = model_and_cv_metrics(corpus, family, net, val_ids, val_strata)
     if scenes:
         index = {str(s["seq_id"]): i for i, s in enumerate(val)}

@@ -86,13 +86,20 @@ def is_finished(log: Path, rounds: int) -> bool:
         except (OSError, ValueError):
             return False
         return rounds in epochs
+    return finished_topics(log, rounds) is not None
+
+
+def finished_topics(log: Path, rounds: int) -> dict[str, list[dict]] | None:
+    """The round log's topics (`read_run_log`) when it is readable, not torn and holds the evaluation of round
+    `rounds`; None otherwise (missing, unreadable, torn or partial)."""
     try:
         topics = read_run_log(log)
     except DataError:
-        return False
+        return None
     if topics.get("__torn__"):
-        return False
-    return any(int(m.get("round", -1)) == rounds for m in topics.get("/fl/round/eval", []))
+        return None
+    done = any(int(m.get("round", -1)) == rounds for m in topics.get("/fl/round/eval", []))
+    return topics if done else None
 
 
 def same_run_elsewhere(job: Job, root: Path) -> Path | None:
@@ -105,9 +112,9 @@ def same_run_elsewhere(job: Job, root: Path) -> Path | None:
     size = job.log.parent.parent.name
     wanted = job.cell.run_config(job.seed)
     for other in sorted(root.glob(f"*/{size}/*/{job.log.name}")):
-        if other == job.log or not is_finished(other, job.cell.length):
+        topics = None if other == job.log else finished_topics(other, job.cell.length)
+        if topics is None:
             continue
-        topics = read_run_log(other)
         logged = topics["/fl/run"][0].get("config", {})
         clients = [c for m in topics.get("/fl/clients", []) for c in m.get("clients", [])]
         if all(logged.get(k, v) == v for k, v in wanted.items()) and len(clients) == job.cell.clients:

@@ -19,7 +19,7 @@ DATA = "synthetic:tiny"
 
 
 def test_recording_of_a_plain_state_dict_holds_its_modes_on_scenes_of_the_chosen_stratum(tmp_path: Path) -> None:
-    from fltp_flower.cli import _central_data
+    from fltp_flower.cli import central_data
     from fltp_flower.corpus import validation_samples
 
     weights = tmp_path / "final_model.pt"  # what a run (or `--keep-models`) leaves: a bare state dict
@@ -28,7 +28,7 @@ def test_recording_of_a_plain_state_dict_holds_its_modes_on_scenes_of_the_chosen
                         count=2, strata=["H"], label=16)
     rows = read_rrd(path)
     family, net = load_weights(weights, "hivt-64")
-    corpus, _, ids, strata = _central_data(DATA, None, None, 18, 0)
+    corpus, _, ids, strata = central_data(DATA, None, None, 18, 0)
     val, kept = validation_samples(corpus, family, ids, strata)
     hard = {str(s["seq_id"]): s for s, st in zip(val, kept, strict=True) if st == "H"}
     shown = [p.split("/")[2] for p in rows if p.endswith("/pred/modes")]
