@@ -21,9 +21,7 @@ under its Flower home is sampled. Printed per run, over rounds 1..R (the round l
 from __future__ import annotations
 
 import argparse
-import os
 import signal
-import subprocess
 import sys
 import tempfile
 import threading
@@ -38,11 +36,10 @@ sys.path[:0] = [str(REPO), str(REPO / "deploy")]
 from round_latency import round_latency
 
 from fltp_flower.flower_processes import (
-    QUIET_FLOWER_ENV,
-    own_local_superlink_env,
+    flower_env,
     processes_with_home,
-    run_config_arg,
-    stop_processes_with_home,
+    run_simulation,
+    simulation_command,
 )
 from fltp_flower.recording.mcap_log import read_log
 from fltp_flower.strategies.selectors.base import num_selected
@@ -117,22 +114,12 @@ def run_one(work: Path, data: str, clients: int, strategy: str, rounds: int, sta
            "val-size": 60, "record-scenes": 0, "max-staleness": staleness, "max-in-flight": in_flight,
            "round-timeout": 3600.0,
            "output-dir": str(out)}
-    env = {**os.environ, **QUIET_FLOWER_ENV, "FLWR_HOME": str(home), "OMP_NUM_THREADS": "1",
-           **own_local_superlink_env(),
-           "PATH": f"{BIN}:{os.environ.get('PATH', '')}"}
-    cmd = [str(BIN / "flwr"), "run", str(REPO), "--stream", "--run-config", run_config_arg(cfg),
-           "--federation-config", f"num-supernodes={clients} client-resources-num-cpus=1"]
+    cmd = simulation_command(REPO, cfg, clients)
     t0 = time.monotonic()
-    try:
-        with MemorySampler(home) as mem:
-            subprocess.run(cmd, env=env, check=True, stdout=subprocess.DEVNULL, timeout=6 * 3600)
-            deadline = time.monotonic() + 300
-            while time.monotonic() < deadline and not list(out.glob("*/final_model.pt")):
-                time.sleep(1)
-    finally:
-        stop_processes_with_home(home)
+    with MemorySampler(home) as mem:
+        run = run_simulation(cmd, flower_env(home), out, timeout_s=6 * 3600)
     return {"name": name, "clients": clients, "strategy": strategy, "staleness": staleness, "in_flight": in_flight,
-            **figures(next(out.glob("*/rounds.mcap")), mem.by_role()), "wall_s": time.monotonic() - t0}
+            **figures(run / "rounds.mcap", mem.by_role()), "wall_s": time.monotonic() - t0}
 
 
 def figures(log_path: Path, roles: dict[str, list[int]] | None = None) -> dict:

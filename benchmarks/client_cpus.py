@@ -18,8 +18,6 @@ first setting. Run it on an idle machine.
 from __future__ import annotations
 
 import argparse
-import os
-import subprocess
 import sys
 import tempfile
 import time
@@ -34,10 +32,9 @@ from round_latency import round_latency
 
 from fltp_flower.experiments.studies import get_study
 from fltp_flower.flower_processes import (
-    QUIET_FLOWER_ENV,
-    own_local_superlink_env,
-    run_config_arg,
-    stop_processes_with_home,
+    flower_env,
+    run_simulation,
+    simulation_command,
 )
 from fltp_flower.recording.mcap_log import read_log
 
@@ -47,20 +44,10 @@ BIN = Path(sys.executable).parent
 def run_cell(work: Path, config: dict, clients: int, cpus: int) -> dict:
     """One `flwr run` of `config` on a Ray told it has `cpus` CPUs (1 per ClientApp); figures and final model."""
     home, out = work / f"home-{cpus}", work / f"runs-{cpus}"
-    env = {**os.environ, **QUIET_FLOWER_ENV, "FLWR_HOME": str(home), "OMP_NUM_THREADS": "1",
-           **own_local_superlink_env(), "PATH": f"{BIN}:{os.environ.get('PATH', '')}"}
-    cmd = [str(BIN / "flwr"), "run", str(REPO), "--stream", "--run-config",
-           run_config_arg({**config, "output-dir": str(out)}),
-           "--federation-config", f"num-supernodes={clients} client-resources-num-cpus=1 init-args-num-cpus={cpus}"]
     started = time.monotonic()
-    try:
-        subprocess.run(cmd, env=env, check=True, stdout=subprocess.DEVNULL, timeout=4 * 3600)
-        deadline = time.monotonic() + 300
-        while time.monotonic() < deadline and not list(out.glob("*/final_model.pt")):
-            time.sleep(1)
-    finally:
-        stop_processes_with_home(home)
-    log_path = next(out.glob("*/rounds.mcap"))
+    cmd = simulation_command(REPO, {**config, "output-dir": str(out)}, clients, ray_cpus=cpus)
+    run = run_simulation(cmd, flower_env(home), out)
+    log_path = run / "rounds.mcap"
     log = read_log(log_path)
     timing = [m for m in log["/fl/round/timing"] if m["round"] > 0]
     final = log["/fl/round/eval"][-1]["metrics"]
@@ -68,7 +55,7 @@ def run_cell(work: Path, config: dict, clients: int, cpus: int) -> dict:
             "train_s": sum(t.get("train_s", 0.0) for t in timing) / len(timing),
             "query_s": sum(t.get("query_s", 0.0) for t in timing) / len(timing),
             "minADE": float(final["minADE"]), "minFDE": float(final["minFDE"]), "wall_s": time.monotonic() - started,
-            "model": torch.load(next(out.glob("*/final_model.pt")), weights_only=True), "log": str(log_path)}
+            "model": torch.load(run / "final_model.pt", weights_only=True), "log": str(log_path)}
 
 
 def main() -> None:

@@ -17,7 +17,6 @@ idle machine: other jobs inflate the deployed modes (more processes) more than t
 from __future__ import annotations
 
 import argparse
-import os
 import signal
 import subprocess
 import sys
@@ -31,10 +30,10 @@ sys.path[:0] = [str(REPO), str(REPO / "deploy")]
 from round_latency import round_latency
 
 from fltp_flower.flower_processes import (
-    QUIET_FLOWER_ENV,
-    own_local_superlink_env,
+    flower_env,
     run_config_arg,
-    stop_processes_with_home,
+    run_simulation,
+    simulation_command,
 )
 
 BIN = Path(sys.executable).parent
@@ -47,9 +46,8 @@ def work_config(rounds: int, epochs: int, out: Path) -> dict[str, object]:
 
 
 def _env(home: Path) -> dict[str, str]:
-    return {**os.environ, **QUIET_FLOWER_ENV, "FLWR_HOME": str(home), "OMP_NUM_THREADS": "1",
-            "FLWR_BIN_DIR": str(BIN), "PATH": f"{BIN}:{os.environ.get('PATH', '')}"}
-
+    """A deployed mode's environment (deploy/*.sh start the Flower binaries of FLWR_BIN_DIR)."""
+    return {**flower_env(home, own_superlink=False), "FLWR_BIN_DIR": str(BIN)}
 
 
 def _log(out: Path) -> Path:
@@ -61,15 +59,8 @@ def _log(out: Path) -> Path:
 
 def run_sim(work: Path, rounds: int, epochs: int, nodes: int) -> Path:
     home, out = work / "sim-home", work / "runs-sim"
-    cmd = [str(BIN / "flwr"), "run", str(REPO), "--stream",
-           "--run-config", run_config_arg(work_config(rounds, epochs, out)),
-           "--federation-config", f"num-supernodes={nodes} client-resources-num-cpus=1"]
-    env = {**_env(home), **own_local_superlink_env()}  # a local SuperLink of its own
-    try:
-        subprocess.run(cmd, env=env, check=True, stdout=subprocess.DEVNULL, timeout=3600)
-    finally:
-        stop_processes_with_home(home)
-    return _log(out)
+    cmd = simulation_command(REPO, work_config(rounds, epochs, out), nodes)
+    return run_simulation(cmd, flower_env(home), out, timeout_s=3600) / "rounds.mcap"
 
 
 def run_deployed(work: Path, rounds: int, epochs: int, nodes: int, cold: bool) -> Path:

@@ -19,8 +19,6 @@ be: same work). Ray's start-up is reported separately, not in the overhead.
 from __future__ import annotations
 
 import argparse
-import os
-import subprocess
 import sys
 import tempfile
 import time
@@ -37,10 +35,9 @@ from fltp_flower.config import RunConfig
 from fltp_flower.corpus import samples
 from fltp_flower.data.complexity import TRAIN_SPLIT
 from fltp_flower.flower_processes import (
-    QUIET_FLOWER_ENV,
-    own_local_superlink_env,
-    run_config_arg,
-    stop_processes_with_home,
+    flower_env,
+    run_simulation,
+    simulation_command,
 )
 from fltp_flower.recording.mcap_log import iter_log, read_log
 from fltp_flower.serverapp.run import RunState, evaluation_set
@@ -52,16 +49,9 @@ THREADS = 1  # one thread on each side: on a loaded machine 2 OpenMP threads can
 
 def simulate(config: dict[str, object], nodes: int, root: Path) -> Path:
     """The run folder of one `flwr run` of `config` on `nodes` simulated clients (one ClientApp at a time)."""
-    env = {**os.environ, **QUIET_FLOWER_ENV, **own_local_superlink_env(), "FLWR_HOME": str(root / "flwr")}
-    cmd = [str(Path(sys.executable).parent / "flwr"), "run", str(REPO), "--stream", "--run-config",
-           run_config_arg({**config, "output-dir": str(root / "runs")}), "--federation-config",
-           f"num-supernodes={nodes} client-resources-num-cpus={THREADS} init-args-num-cpus={THREADS}"]
-    try:
-        subprocess.run(cmd, env=env, check=True, stdout=subprocess.DEVNULL)
-    finally:  # the local SuperLink `flwr run` started, by PID (its environment names our FLWR_HOME)
-        stop_processes_with_home(root / "flwr")
-    (run,) = list((root / "runs").iterdir())
-    return run
+    cmd = simulation_command(REPO, {**config, "output-dir": str(root / "runs")}, nodes, ray_cpus=THREADS,
+                             client_cpus=THREADS)
+    return run_simulation(cmd, flower_env(root / "flwr", threads=THREADS), root / "runs")
 
 
 def log_times(mcap: Path) -> tuple[float, float]:

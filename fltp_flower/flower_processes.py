@@ -1,6 +1,6 @@
 """Starting and ending local Flower processes from scripts and tests: a quiet environment and log, `--run-config`
-text, a local SuperLink on ports of its own, and the processes that belong to one `FLWR_HOME` (found by their
-environment, ended by PID)."""
+text, a local SuperLink on ports of its own, one whole simulation run, and the processes that belong to one
+`FLWR_HOME` (found by their environment, ended by PID)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,10 @@ import logging
 import os
 import signal
 import socket
+import subprocess
+import sys
 import time
+from collections.abc import Mapping
 from pathlib import Path
 
 QUIET_FLOWER_ENV = {
@@ -81,3 +84,44 @@ def stop_processes_with_home(flwr_home: str | Path, timeout_s: float = 10.0) -> 
     while time.monotonic() < deadline and processes_with_home(flwr_home):
         time.sleep(0.2)
     return pids
+
+
+def flower_env(flwr_home: str | Path, base: Mapping[str, str] | None = None, own_superlink: bool = True,
+               threads: int = 1) -> dict[str, str]:
+    """Environment for a Flower process of our own: `base` (default os.environ) with QUIET_FLOWER_ENV, FLWR_HOME,
+    OMP_NUM_THREADS, this Python's bin folder first on PATH and, with `own_superlink`, free local SuperLink ports."""
+    base = os.environ if base is None else base
+    bin_dir = str(Path(sys.executable).parent)
+    env = {**base, **QUIET_FLOWER_ENV, "FLWR_HOME": str(flwr_home), "OMP_NUM_THREADS": str(threads),
+           "PATH": f"{bin_dir}:{base.get('PATH', '')}"}
+    return {**env, **own_local_superlink_env()} if own_superlink else env
+
+
+def simulation_command(app: str | Path, run_config: dict[str, object], supernodes: int, ray_cpus: int | None = None,
+                       client_cpus: int = 1) -> list[str]:
+    """`flwr run APP --stream` of `run_config` on `supernodes` simulated SuperNodes, each ClientApp given
+    `client_cpus` CPUs, Ray told of `ray_cpus` CPUs (None: what it finds), with the `flwr` beside this Python."""
+    federation = f"num-supernodes={supernodes} client-resources-num-cpus={client_cpus}"
+    if ray_cpus is not None:
+        federation += f" init-args-num-cpus={ray_cpus}"
+    return [str(Path(sys.executable).parent / "flwr"), "run", str(app), "--stream", "--run-config",
+            run_config_arg(run_config), "--federation-config", federation]
+
+
+def run_simulation(command: list[str], env: Mapping[str, str], output_dir: Path, timeout_s: float = 4 * 3600,
+                   wait_s: float = 300.0) -> Path:
+    """Run a `simulation_command` (stdout dropped) under `env`'s FLWR_HOME, wait up to `wait_s` for the run's
+    `final_model.pt` under `output_dir` (`flwr run --stream` may return before the ServerApp has written it), end
+    the processes of that home (the local SuperLink), and return the run folder. CalledProcessError when `flwr run`
+    fails; RuntimeError when no finished run folder appears."""
+    try:
+        subprocess.run(command, env=dict(env), check=True, stdout=subprocess.DEVNULL, timeout=timeout_s)
+        deadline = time.monotonic() + wait_s
+        while time.monotonic() < deadline and not list(output_dir.glob("*/final_model.pt")):
+            time.sleep(1)
+    finally:
+        stop_processes_with_home(env["FLWR_HOME"])
+    done = sorted(p.parent for p in output_dir.glob("*/final_model.pt"))
+    if not done:
+        raise RuntimeError(f"no finished run under {output_dir} (no final_model.pt after {wait_s:.0f} s)")
+    return done[-1]

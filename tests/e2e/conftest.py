@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import os
 import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -14,10 +13,9 @@ from pathlib import Path
 import pytest
 
 from fltp_flower.flower_processes import (
-    QUIET_FLOWER_ENV,
-    own_local_superlink_env,
+    flower_env,
     processes_with_home,
-    run_config_arg,
+    simulation_command,
     stop_processes_with_home,
 )
 
@@ -30,14 +28,11 @@ class FlowerRunner:
     def __init__(self, root: Path, data_home: Path) -> None:
         self.flwr_home = root / "flwr-home"
         self.runs_home = root / "runs"
-        self.env = {**os.environ, **QUIET_FLOWER_ENV, "FLWR_HOME": str(self.flwr_home),
-                    "FLTP_DATA_HOME": str(data_home), "FLTP_RUNS_HOME": str(self.runs_home), "OMP_NUM_THREADS": "1",
-                    **own_local_superlink_env()}
+        self.env = flower_env(self.flwr_home, base={**os.environ, "FLTP_DATA_HOME": str(data_home),
+                                                    "FLTP_RUNS_HOME": str(self.runs_home)})
 
     def command(self, num_supernodes: int, **run_config: object) -> list[str]:
-        return [str(Path(sys.executable).parent / "flwr"), "run", str(REPO), "--stream",
-                "--run-config", run_config_arg(run_config),
-                "--federation-config", f"num-supernodes={num_supernodes} client-resources-num-cpus=1"]
+        return simulation_command(REPO, run_config, num_supernodes)
 
     def processes(self, name: str) -> list[int]:
         """PIDs of our processes (FLWR_HOME = ours) whose command line contains `name`."""
