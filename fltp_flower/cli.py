@@ -216,11 +216,11 @@ def evaluate_cmd(checkpoint: Path, data: str = typer.Option("synthetic:default",
     typer.echo(pd.DataFrame(rows).round(4).to_string())
 
 
-from viz.cli import viz_app  # noqa: E402 - the visualisation commands (viz/ package, shipped with this one)
+from viz.cli import viz_app  # the visualisation commands (viz/ package, shipped with this one)
 
 app.add_typer(viz_app, name="viz")
 
-from fltp_flower.experiments.cli import experiment_app  # noqa: E402
+from fltp_flower.experiments.cli import experiment_app
 
 app.add_typer(experiment_app, name="experiment")
 

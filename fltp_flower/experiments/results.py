@@ -90,13 +90,41 @@ def summary_table(final: pd.DataFrame, reference_of: Callable[[str], str], order
             row["beats CV"] = f"{int(beats.sum())}/{len(g)}"
         if cell != reference and not ref.empty:
             seeds = sorted(set(g.index) & set(ref.index))
+            row["reference"] = reference
             for m in ("minADE", "minFDE"):
-                mean, lo, hi = paired_interval(g.loc[seeds, m].to_numpy() - ref.loc[seeds, m].to_numpy())
-                verdict = "" if math.isnan(lo) else (" *" if lo > 0 or hi < 0 else "")
-                row["reference"] = reference
-                row[f"Δ{m}"] = (f"{mean:+.3f} [{lo:+.3f}, {hi:+.3f}]{verdict}" if not math.isnan(lo)
-                                               else f"{mean:+.3f} (1 seed)")
+                row[f"Δ{m}"] = delta_text(g.loc[seeds, m].to_numpy() - ref.loc[seeds, m].to_numpy())
         out.append(row)
+    return pd.DataFrame(out)
+
+
+def delta_text(diff: np.ndarray) -> str:
+    """"mean [low, high]" of paired differences (95 % paired t), " *" appended where the interval excludes 0;
+    "mean (1 seed)" for a single pair."""
+    mean, lo, hi = paired_interval(diff)
+    if math.isnan(lo):
+        return f"{mean:+.3f} (1 seed)"
+    return f"{mean:+.3f} [{lo:+.3f}, {hi:+.3f}]" + (" *" if lo > 0 or hi < 0 else "")
+
+
+def contender_table(final: pd.DataFrame, contender: str, order: list[str]) -> pd.DataFrame:
+    """Paired differences (minADE, minFDE) of each `contender` cell ("<contender>/<group>" or "<contender>")
+    against every other cell of the same group (same part after "/"), over the seeds both have: the test of a
+    claim that the contender is best, against each alternative rather than the reference alone."""
+    out = []
+    for cell in order:
+        method, _, group = cell.partition("/")
+        mine = final[final["cell"] == cell].set_index("seed")
+        if method != contender or mine.empty:
+            continue
+        for other in order:
+            theirs = final[final["cell"] == other].set_index("seed")
+            seeds = sorted(set(mine.index) & set(theirs.index))
+            if other == cell or other.partition("/")[2] != group or not seeds:
+                continue
+            row: dict[str, object] = {"cell": cell, "against": other, "seeds": len(seeds)}
+            for m in ("minADE", "minFDE"):
+                row[f"Δ{m}"] = delta_text(mine.loc[seeds, m].to_numpy() - theirs.loc[seeds, m].to_numpy())
+            out.append(row)
     return pd.DataFrame(out)
 
 
@@ -106,6 +134,16 @@ def _markdown(df: pd.DataFrame) -> str:
     lines += ["| " + " | ".join(str(v) if not (isinstance(v, float) and math.isnan(v)) else "" for v in r) + " |"
               for r in df.itertuples(index=False)]
     return "\n".join(lines)
+
+
+def _contender_section(study: Study, final: pd.DataFrame, order: list[str]) -> list[str]:
+    """The report's lines on `study.contender` against each other method (none without a contender)."""
+    table = contender_table(final, study.contender, order) if study.contender else pd.DataFrame()
+    if table.empty:
+        return []
+    return [(f"`{study.contender}` against each other method of its group (paired over the seeds both have; "
+            "95 % paired-t interval, `*` where it excludes 0; no correction for the number of comparisons):"), "",
+            _markdown(table), ""]
 
 
 def write_report(study: Study, size: str, seeds: list[int] | None, root: Path) -> Path:
@@ -124,7 +162,8 @@ def write_report(study: Study, size: str, seeds: list[int] | None, root: Path) -
         raise FileNotFoundError(f"{folder}: no finished round logs of study {study.name!r} at size {size!r}")
     atomic_write_text(folder / "results.csv", results.to_csv(index=False))
     order = [c.name for c in study.cells(size)]
-    table = summary_table(final_rows(results), lambda c: study.reference_of(c, order), order)
+    final = final_rows(results)
+    table = summary_table(final, lambda c: study.reference_of(c, order), order)
     runs = [loaded[j.log] for j in federated]
     save_figure(curves_figure(runs), folder / "curves.png")
     figures = ["curves.png"]
@@ -147,7 +186,8 @@ def write_report(study: Study, size: str, seeds: list[int] | None, root: Path) -
          f"difference to the reference cell (`{study.reference}` of the same group; same seed: same partition "
          "and initial model) with a 95 % paired-t interval, `*` where it excludes 0. CV = constant velocity on "
          "the same validation scenes."), "",
-        _markdown(table), "", "Figures: " + ", ".join(f"[{f}]({f})" for f in figures), "",
+        _markdown(table), "", *_contender_section(study, final, order),
+        "Figures: " + ", ".join(f"[{f}]({f})" for f in figures), "",
         f"Rebuilt by `fltp experiment report {study.name} --size {size}` from the round logs in this folder.", "",
     ])
     path = folder / "results.md"

@@ -68,7 +68,8 @@ class Cell:
 class Study:
     """`grid(size)` -> (cell name, overrides) pairs. Paired differences are taken to the `reference` cell
     of the same group: for cell "<method>/<group>" the cell "<reference>/<group>" when there is one, else
-    "<reference>"."""
+    "<reference>". `contender`: the method a claim says is best (e.g. "fltp-dr"); the report also pairs it
+    with every other method of its group."""
 
     name: str
     description: str
@@ -76,6 +77,7 @@ class Study:
     reference: str
     sizes: tuple[str, ...] = SIZES
     seeds: dict[str, tuple[int, ...]] = field(default_factory=lambda: {"small": (1, 2), "paper": (1, 2, 3)})
+    contender: str = ""
 
     def reference_of(self, cell: str, names: list[str]) -> str:
         """The cell `cell` is compared with (see the class docstring)."""
@@ -167,7 +169,7 @@ STUDIES: dict[str, Study] = {s.name: s for s in (
           "fltp"),
     Study("selection", "Random, High Loss, FLTP-NLL, High Rank + Random, FLTP-DR at several α (paper Table "
           "'Performance comparison across selection methods')", _selection, "random",
-          seeds={"small": (1, 2, 3), "paper": (1, 2, 3)}),
+          seeds={"small": (1, 2, 3), "paper": (1, 2, 3)}, contender="fltp-dr"),
     Study("uncertainty", "FLTP vs FLTP-NLL / FLTP-AU at two f2 (paper Table 'Performance on Argoverse "
           "Validation Set')", _uncertainty, "fltp"),
     Study("mixture", "training mixture Mix(p_H, p_M, p_E) (paper Table 'Consolidated', Panel A)", _mixture,
@@ -177,7 +179,7 @@ STUDIES: dict[str, Study] = {s.name: s for s in (
     Study("complexity-grid", "training complexity E / M / H / mixed, validated per stratum (paper Fig. "
           "'complexity analysis')", _complexity_grid, "train-mixed"),
     Study("beyond", "Power-of-Choice, Oort, FLTP-DR-prob with and without Hájek weighting, FLTP-DR with "
-          "reused losses, against Random and FLTP-DR", _beyond, "random"),
+          "reused losses, against Random and FLTP-DR", _beyond, "random", contender="fltp-dr"),
     Study("smoke", "two federated cells of two rounds and a one-epoch centralized cell on synthetic:tiny (the "
           "CI end-to-end test)", _smoke, "random",
           sizes=("smoke",), seeds={"smoke": (0,)}),

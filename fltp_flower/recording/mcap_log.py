@@ -21,7 +21,7 @@ import struct
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, Self
 
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader
@@ -133,7 +133,7 @@ class RoundLog:
             self._writer.finish()
             self._file.close()
 
-    def __enter__(self) -> RoundLog:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc: object) -> None:

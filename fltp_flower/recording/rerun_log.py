@@ -23,7 +23,7 @@ import os
 from collections import Counter
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Self
 
 import numpy as np
 import rerun as rr
@@ -237,7 +237,7 @@ class RerunRecorder:
         if compact:
             compact_rrd(self.path)
 
-    def __enter__(self) -> RerunRecorder:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc: object) -> None:

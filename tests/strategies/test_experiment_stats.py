@@ -7,7 +7,7 @@ import pandas as pd
 import pytest
 from scipy import stats
 
-from fltp_flower.experiments.results import final_rows, paired_interval, summary_table
+from fltp_flower.experiments.results import contender_table, final_rows, paired_interval, summary_table
 from fltp_flower.experiments.runner import is_finished, jobs
 from fltp_flower.experiments.studies import SIZES, STUDIES, Cell, get_study
 
@@ -69,6 +69,26 @@ def test_summary_table_pairs_by_seed_and_marks_distinguishable_differences() -> 
     beats = int(((ref["minADE"] < ref["cv/minADE"]) & (ref["minFDE"] < ref["cv/minFDE"])).sum())
     assert 0 < beats < 4 and table.loc["random", "beats CV"] == f"{beats}/4"
     assert "ΔminADE" not in table.columns or pd.isna(table.loc["random", "ΔminADE"])
+
+
+def test_contender_is_paired_with_every_other_method_of_its_group_only() -> None:
+    rows = []
+    for seed in range(3):
+        for group, gap in (("a0.1", -0.4), ("a1", 0.0)):
+            for method, shift in (("random", 0.0), ("loss", gap / 2), ("dr", gap)):
+                noise = 0.01 * ((seed * 5 + len(method)) % 3 - 1)
+                rows.append({"cell": f"{method}/{group}", "seed": seed, "round": 4, "minADE": 2.0 + seed + shift + noise,
+                             "minFDE": 4.0 + seed + 2 * shift + noise})
+    rows = [r for r in rows if not (r["cell"] == "loss/a1" and r["seed"] == 2)]  # one run missing
+    order = [f"{m}/{g}" for g in ("a0.1", "a1") for m in ("random", "loss", "dr")]
+    table = contender_table(pd.DataFrame(rows), "dr", order)
+    assert list(zip(table["cell"], table["against"])) == [
+        ("dr/a0.1", "random/a0.1"), ("dr/a0.1", "loss/a0.1"), ("dr/a1", "random/a1"), ("dr/a1", "loss/a1")]
+    got = table.set_index("against")
+    assert got.loc["random/a0.1", "ΔminADE"].startswith("-0.4") and got.loc["random/a0.1", "ΔminADE"].endswith("*")
+    assert got.loc["loss/a0.1", "ΔminFDE"].startswith("-0.4") and got.loc["loss/a0.1", "ΔminFDE"].endswith("*")
+    assert not got.loc["random/a1", "ΔminADE"].endswith("*") and got.loc["loss/a1", "seeds"] == 2
+    assert contender_table(pd.DataFrame(rows), "nobody", order).empty
 
 
 def test_central_cells_use_train_central_on_the_federated_manifest() -> None:
