@@ -23,6 +23,7 @@ from fltp_flower.data.synthetic.network import TURN_LEFT, RoadNetwork
 CONFLICT_DISTANCE = 2.6  # m between centerlines: two 1.9 m wide vehicles plus a margin
 CROSSWALK_HALF_WIDTH = 2.0  # m either side of a crosswalk's line that a vehicle must keep clear
 RANK_YIELD, RANK_LEFT, RANK_MAJOR = 0, 1, 2
+_WALK_REACH = 3.0  # m, bounding-box margin of the crosswalk prefilter (> hypot(2.0, 0.5))
 
 
 @dataclass(frozen=True)
@@ -77,11 +78,31 @@ def _related(net: RoadNetwork) -> set[tuple[int, int]]:
     return pairs | {(b, a) for a, b in pairs}
 
 
-def _intervals(points: np.ndarray, spacing: np.ndarray, a: int, b: int, dist: float) -> tuple[float, float]:
-    """Arc-length interval on lane a where its centerline is within `dist` of lane b's centerline."""
-    d = np.linalg.norm(points[a][:, None, :] - points[b][None, :, :], axis=2).min(axis=1)
-    close = np.flatnonzero(d < dist)
-    return float(close.min() - 1) * spacing[a], float(close.max() + 1) * spacing[a]
+def _intervals(points: np.ndarray, spacing: np.ndarray, a: np.ndarray, b: np.ndarray, dist: float,
+               batch: int = 256) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Arc-length intervals where lane a's centerline is within `dist` of lane b's, for P lane pairs.
+
+    Args:
+        points: (L, N, 2) centerline points; spacing: (L,) m between them; a, b: (P,) lane rows.
+
+    Returns:
+        (enter_a, leave_a, enter_b, leave_b), each (P,) float64: the interval on lane a (first close point - 1,
+        last + 1, times the spacing) and the one on lane b. Each pair must come closer than `dist`.
+    """
+    out = np.zeros((4, a.shape[0]))
+    for lo in range(0, a.shape[0], batch):
+        pa, pb = points[a[lo : lo + batch]], points[b[lo : lo + batch]]
+        diff = pa[:, :, None, :] - pb[:, None, :, :]  # (B, N, N, 2)
+        d = np.sqrt(np.add.reduce(diff * diff, axis=3))  # as np.linalg.norm(..., axis=-1)
+        for k, close in enumerate((d.min(axis=2) < dist, d.min(axis=1) < dist)):  # lane a, lane b
+            if not close.any(axis=1).all():
+                raise ValueError("a conflict pair whose centerlines are never closer than `dist`")
+            first = np.argmax(close, axis=1)
+            last = close.shape[1] - 1 - np.argmax(close[:, ::-1], axis=1)
+            lane_spacing = spacing[(a if k == 0 else b)[lo : lo + batch]]
+            out[2 * k, lo : lo + batch] = (first - 1).astype(np.float64) * lane_spacing
+            out[2 * k + 1, lo : lo + batch] = (last + 1).astype(np.float64) * lane_spacing
+    return out[0], out[1], out[2], out[3]
 
 
 _TABLES: dict[int, tuple[RoadNetwork, ConflictTable]] = {}
@@ -100,21 +121,21 @@ def build_conflicts(net: RoadNetwork) -> ConflictTable:
     flat = points.reshape(-1, 2)
     owner = np.repeat(np.arange(n_l), points.shape[1])
     near = cKDTree(flat).query_pairs(CONFLICT_DISTANCE, output_type="ndarray")
-    lane_pairs = np.unique(np.sort(np.stack([owner[near[:, 0]], owner[near[:, 1]]], axis=1), axis=1), axis=0)
-    lane_pairs = lane_pairs[lane_pairs[:, 0] != lane_pairs[:, 1]]
+    first, second = owner[near[:, 0]], owner[near[:, 1]]
+    apart = first != second
+    code = np.unique(np.minimum(first, second)[apart] * n_l + np.maximum(first, second)[apart])
+    lane_pairs = np.stack([code // n_l, code % n_l], axis=1)  # sorted unique (a, b), a < b
     related = _related(net)
+    keep = np.array([(int(a), int(b)) not in related for a, b in lane_pairs], bool).reshape(-1)
+    a, b = lane_pairs[keep, 0], lane_pairs[keep, 1]
+    ea, la, eb, lb = _intervals(points, spacing, a, b, CONFLICT_DISTANCE)
     rank = lane_rank(net)
-    rows: list[tuple[int, int, float, float, float, float, bool, bool]] = []
-    for a, b in lane_pairs:
-        a, b = int(a), int(b)
-        if (a, b) in related:
-            continue
-        ea, la = _intervals(points, spacing, a, b, CONFLICT_DISTANCE)
-        eb, lb = _intervals(points, spacing, b, a, CONFLICT_DISTANCE)
-        equal = rank[a] == rank[b]
-        rows.append((a, b, ea, la, eb, lb, bool(rank[a] < rank[b]), bool(equal)))
-        rows.append((b, a, eb, lb, ea, la, bool(rank[b] < rank[a]), bool(equal)))
-    arr = np.array([r[:6] for r in rows], dtype=np.float64).reshape(-1, 6)
+    # each conflict twice, (a, b) then (b, a)
+    arr = np.stack(
+        [np.stack(cols, axis=1) for cols in ((a, b, ea, la, eb, lb), (b, a, eb, lb, ea, la))], axis=1
+    ).reshape(-1, 6).astype(np.float64)
+    yields = np.stack([rank[a] < rank[b], rank[b] < rank[a]], axis=1).reshape(-1)
+    equal = np.repeat(rank[a] == rank[b], 2)
     lane = arr[:, 0].astype(np.int64)
     table_rows = _rows_of(lane, n_l)
     w_lane, w_cross, w_enter, w_leave = _crosswalk_rows(net)
@@ -125,8 +146,8 @@ def build_conflicts(net: RoadNetwork) -> ConflictTable:
         leave=arr[:, 3],
         other_enter=np.maximum(arr[:, 4], 0.0),
         other_leave=arr[:, 5],
-        yields=np.array([r[6] for r in rows], dtype=bool),
-        first_come=np.array([r[7] for r in rows], dtype=bool),
+        yields=yields.astype(bool),
+        first_come=equal.astype(bool),
         rows_of_lane=table_rows,
         walk_lane=w_lane,
         walk_crossing=w_cross,
@@ -148,8 +169,12 @@ def _rows_of(lane: np.ndarray, n_l: int) -> np.ndarray:
 
 
 def _crosswalk_rows(net: RoadNetwork) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Lanes crossing each crosswalk and the interval on the lane within CROSSWALK_HALF_WIDTH of its line."""
+    """Lanes crossing each crosswalk and the interval on the lane within CROSSWALK_HALF_WIDTH of its line.
+
+    Only lanes whose bounding box comes within `_WALK_REACH` of the crosswalk's are tested (a point inside
+    lies within hypot(CROSSWALK_HALF_WIDTH, 0.5) of the line, so no other lane has one)."""
     lanes, crossings, enters, leaves = [], [], [], []
+    box_lo, box_hi = net.points.min(axis=1), net.points.max(axis=1)  # (L, 2) per-lane bounding boxes
     for x, (p, q) in enumerate(net.crosswalks):
         d = q - p
         length = float(np.linalg.norm(d))
@@ -157,12 +182,16 @@ def _crosswalk_rows(net: RoadNetwork) -> tuple[np.ndarray, np.ndarray, np.ndarra
             continue
         u = d / length
         normal = np.array([-u[1], u[0]])
-        rel = net.points - p  # (L, P, 2)
+        near = np.flatnonzero(
+            (box_lo <= np.maximum(p, q) + _WALK_REACH).all(1) & (box_hi >= np.minimum(p, q) - _WALK_REACH).all(1)
+        )
+        rel = net.points[near] - p  # (L', P, 2)
         along = rel @ u
         across = rel @ normal
         inside = (np.abs(across) < CROSSWALK_HALF_WIDTH) & (along > -0.5) & (along < length + 0.5)
-        for lane in np.flatnonzero(inside.any(axis=1)):
-            idx = np.flatnonzero(inside[lane])
+        for k in np.flatnonzero(inside.any(axis=1)):
+            idx = np.flatnonzero(inside[k])
+            lane = near[k]
             lanes.append(int(lane))
             crossings.append(x)
             enters.append(max(0.0, float(idx.min() - 1) * net.spacing[lane]))
