@@ -47,30 +47,25 @@ def _close_pairs(xy: np.ndarray, steps: np.ndarray, reach: float) -> tuple[np.nd
     return a[keep], b[keep]
 
 
-def _axes(heading: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Unit vectors along a box's length (u) and width (v), each (..., 2)."""
-    c, s = np.cos(heading), np.sin(heading)
-    return np.stack([c, s], -1), np.stack([-s, c], -1)
-
-
-def _boxes_overlap(d: np.ndarray, h1: np.ndarray, h2: np.ndarray, half_l: float, half_w: float) -> np.ndarray:
-    """(M,) bool: do two equal boxes (half extents half_l x half_w) with centre offset d (M, 2) overlap?"""
-    u1, v1 = _axes(h1)
-    u2, v2 = _axes(h2)
-    hit = np.ones(d.shape[0], bool)
-    for axis in (u1, v1, u2, v2):
-        r1 = half_l * np.abs((u1 * axis).sum(1)) + half_w * np.abs((v1 * axis).sum(1))
-        r2 = half_l * np.abs((u2 * axis).sum(1)) + half_w * np.abs((v2 * axis).sum(1))
-        hit &= np.abs((d * axis).sum(1)) <= r1 + r2 + _EPS
-    return hit
+def _boxes_overlap(
+    dx: np.ndarray, dy: np.ndarray, h1: np.ndarray, h2: np.ndarray, half_l: float, half_w: float
+) -> np.ndarray:
+    """(M,) bool: do two equal boxes (half extents half_l x half_w, headings h1, h2 (M,)) with centre offset
+    (dx, dy) (M,) overlap? The separating axis test on the four edge normals, all at once."""
+    c1, s1, c2, s2 = np.cos(h1), np.sin(h1), np.cos(h2), np.sin(h2)
+    ax = np.stack([c1, -s1, c2, -s2])  # (4, M) axes u1, v1, u2, v2 (u = (c, s), v = (-s, c))
+    ay = np.stack([s1, c1, s2, c2])
+    r1 = half_l * np.abs(c1 * ax + s1 * ay) + half_w * np.abs(-s1 * ax + c1 * ay)
+    r2 = half_l * np.abs(c2 * ax + s2 * ay) + half_w * np.abs(-s2 * ax + c2 * ay)
+    return (np.abs(dx * ax + dy * ay) <= r1 + r2 + _EPS).all(axis=0)
 
 
 def _box_disc_overlap(
-    d: np.ndarray, heading: np.ndarray, half_l: float, half_w: float, radius: float
+    dx: np.ndarray, dy: np.ndarray, heading: np.ndarray, half_l: float, half_w: float, radius: float
 ) -> np.ndarray:
-    """(M,) bool: does a disc of `radius` at offset d (M, 2) from a box's centre touch the box?"""
-    u, v = _axes(heading)
-    along, across = (d * u).sum(1), (d * v).sum(1)
+    """(M,) bool: does a disc of `radius` at offset (dx, dy) (M,) from a box's centre touch the box?"""
+    c, s = np.cos(heading), np.sin(heading)
+    along, across = dx * c + dy * s, -s * dx + c * dy
     out_l = np.maximum(np.abs(along) - half_l, 0.0)
     out_w = np.maximum(np.abs(across) - half_w, 0.0)
     return out_l**2 + out_w**2 <= (radius + _EPS) ** 2
@@ -113,27 +108,25 @@ def overlapping_pairs(
     if a.shape[0] == 0:
         return np.zeros((0, 3), np.int64)
     t, i, j = steps[a], cols[a], cols[b]
-    d = xy[b] - xy[a]
+    dx, dy = xy[b, 0] - xy[a, 0], xy[b, 1] - xy[a, 1]
     veh_i, veh_j = is_vehicle[i], is_vehicle[j]
     hit = np.zeros(a.shape[0], bool)
-    both = veh_i & veh_j
-    if both.any():
+    both = np.flatnonzero(veh_i & veh_j)
+    if both.shape[0]:
         hit[both] = _boxes_overlap(
-            d[both], heading[t[both], i[both]], heading[t[both], j[both]], half_l, half_w
+            dx[both], dy[both], heading[t[both], i[both]], heading[t[both], j[both]], half_l, half_w
         )
-    box_disc = veh_i & ~veh_j  # box i, disc j: offset of the disc from the box is d
-    if box_disc.any():
-        hit[box_disc] = _box_disc_overlap(
-            d[box_disc], heading[t[box_disc], i[box_disc]], half_l, half_w, radius
-        )
-    disc_box = ~veh_i & veh_j  # disc i, box j: offset of the disc from the box is -d
-    if disc_box.any():
-        hit[disc_box] = _box_disc_overlap(
-            -d[disc_box], heading[t[disc_box], j[disc_box]], half_l, half_w, radius
+    mixed = np.flatnonzero(veh_i != veh_j)  # the offset of the disc from the box: d (box i) or -d (box j)
+    if mixed.shape[0]:
+        box_i = veh_i[mixed]
+        box = np.where(box_i, i[mixed], j[mixed])
+        hit[mixed] = _box_disc_overlap(
+            np.where(box_i, dx[mixed], -dx[mixed]), np.where(box_i, dy[mixed], -dy[mixed]),
+            heading[t[mixed], box], half_l, half_w, radius,
         )
     discs = ~veh_i & ~veh_j
     if discs.any():
-        hit[discs] = (d[discs] ** 2).sum(1) <= (2 * radius + _EPS) ** 2
+        hit[discs] = dx[discs] ** 2 + dy[discs] ** 2 <= (2 * radius + _EPS) ** 2
     t, i, j = t[hit], i[hit], j[hit]
     out = np.column_stack([t, np.minimum(i, j), np.maximum(i, j)]).astype(np.int64)
     return out[np.lexsort((out[:, 2], out[:, 1], out[:, 0]))]
