@@ -99,6 +99,13 @@ def _smooth(t: np.ndarray) -> np.ndarray:
     return 0.5 * (1.0 + np.cos(np.pi * np.clip(t, 0.0, 1.0)))
 
 
+def _csr(rows_of_lane: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(flat rows, start, count) of a -1 padded (L, C) row table: lane l's rows are flat[start[l]:][:count[l]]."""
+    present = rows_of_lane >= 0
+    count = present.sum(1)
+    return rows_of_lane[present], np.cumsum(count) - count, count
+
+
 class _Traffic:
     """Mutable simulation state; arrays of length V (vehicle slots)."""
 
@@ -111,6 +118,9 @@ class _Traffic:
     def __init__(self, net: RoadNetwork, style: CityStyle, cfg: SimConfig, rng: np.random.Generator) -> None:
         self.net, self.style, self.cfg, self.rng = net, style, cfg, rng
         self.table = conflicts_of(net)
+        self._zone_rows, self._walk_rows = _csr(self.table.rows_of_lane), _csr(self.table.walk_rows_of_lane)
+        self._zone_line = self.table.enter - HALF - ZONE_MARGIN  # (R,) where a vehicle stops for a zone
+        self._walk_line = self.table.walk_enter - HALF - ZONE_MARGIN  # (X,) ... for a crosswalk
         n_l = net.num_lanes
         self.length = np.append(net.length, np.inf)  # index -1 (no lane) -> sentinel
         self.limit = np.append(net.speed_limit, np.inf)
@@ -336,6 +346,21 @@ class _Traffic:
         tta = np.where(has, dist / np.maximum(speeds[before] if keys.shape[0] else 1.0, 0.5), np.inf)
         return occupied, tta
 
+    @staticmethod
+    def _route_rows(
+        route: np.ndarray, csr: tuple[np.ndarray, np.ndarray, np.ndarray]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(veh, k, r) for every table row r of every route lane route[veh, k] >= 0 (route (V, 3)), in the
+        order of the entries of `rows_of_lane[route]` >= 0, without building that (V, 3, C) array; `csr` is
+        `_csr(rows_of_lane)`."""
+        flat, start, count = csr
+        where = np.flatnonzero(route.reshape(-1) >= 0)  # (veh, k) pairs, veh-major
+        lane = route.reshape(-1)[where]
+        n = count[lane]
+        pos = np.repeat(where, n)
+        first = np.repeat(start[lane], n) + (np.arange(pos.shape[0]) - np.repeat(np.cumsum(n) - n, n))
+        return pos // 3, pos % 3, flat[first]
+
     def _yield_gap(self, keys, speeds, lanes, crossing_busy: np.ndarray) -> np.ndarray:
         """(V,) distance to the nearest line the vehicle must stop at for a conflict zone or a crosswalk."""
         t, v = self.table, self.slots
@@ -349,14 +374,11 @@ class _Traffic:
         reach = np.maximum(30.0, 5.0 * self.speed)
         blocked_any = np.zeros(v, bool)
         if t.lane.shape[0]:
-            occ, tta = self._zone_state(keys, speeds, lanes, t.other, t.other_enter, t.other_leave)
-            rows = t.rows_of_lane[np.maximum(route, 0)]  # (V, 3, C)
-            rows = np.where((route >= 0)[..., None], rows, -1)
-            veh, k, c = np.nonzero(rows >= 0)
-            r = rows[veh, k, c]
-            dist = t.enter[r] - HALF - ZONE_MARGIN - own_s[veh, k]
+            veh, k, r = self._route_rows(route, self._zone_rows)
+            dist = self._zone_line[r] - own_s[veh, k]
             near = (dist >= 0) & (dist < reach[veh])
             veh, k, r, dist = veh[near], k[near], r[near], dist[near]
+            occ, tta = self._zone_state(keys, speeds, lanes, t.other[r], t.other_enter[r], t.other_leave[r])
             # a junction is not entered while a zone inside it is blocked ("don't block the box"); only a
             # permissive left turn moves up to the zone where it gives way to oncoming traffic
             entry = -own_s[veh, k] - HALF - 0.3
@@ -366,18 +388,15 @@ class _Traffic:
             clear = (dist + t.leave[r] - t.enter[r] + VEHICLE_LENGTH) / np.maximum(self.speed[veh], 2.0)
             need = np.maximum(self.critical_gap[veh], clear + 1.0)
             waived = self.blocked_s[veh] > DEADLOCK_S
-            give_way = t.yields[r] & (tta[r] < need) & ~waived
-            first = t.first_come[r] & (tta[r] < np.minimum(own_tta, 6.0)) & ~waived
-            block = occ[r] | give_way | first
+            give_way = t.yields[r] & (tta < need) & ~waived
+            first = t.first_come[r] & (tta < np.minimum(own_tta, 6.0)) & ~waived
+            block = occ | give_way | first
             stop_dist = np.where(block, line, np.inf)
             np.minimum.at(gap, veh, stop_dist)
             blocked_any[veh[block]] = True
         if t.walk_lane.shape[0] and crossing_busy.any():
-            rows = t.walk_rows_of_lane[np.maximum(route, 0)]
-            rows = np.where((route >= 0)[..., None], rows, -1)
-            veh, k, c = np.nonzero(rows >= 0)
-            r = rows[veh, k, c]
-            dist = t.walk_enter[r] - HALF - ZONE_MARGIN - own_s[veh, k]
+            veh, k, r = self._route_rows(route, self._walk_rows)
+            dist = self._walk_line[r] - own_s[veh, k]
             block = (dist >= 0) & (dist < reach[veh]) & crossing_busy[t.walk_crossing[r]]
             np.minimum.at(gap, veh[block], dist[block])
             blocked_any[veh[block]] = True
