@@ -118,6 +118,7 @@ class _Traffic:
     def __init__(self, net: RoadNetwork, style: CityStyle, cfg: SimConfig, rng: np.random.Generator) -> None:
         self.net, self.style, self.cfg, self.rng = net, style, cfg, rng
         self.table = conflicts_of(net)
+        self._flat_points = net.points.reshape(-1, 2)
         self._zone_rows, self._walk_rows = _csr(self.table.rows_of_lane), _csr(self.table.walk_rows_of_lane)
         self._zone_line = self.table.enter - HALF - ZONE_MARGIN  # (R,) where a vehicle stops for a zone
         self._walk_line = self.table.walk_enter - HALF - ZONE_MARGIN  # (X,) ... for a crosswalk
@@ -274,7 +275,8 @@ class _Traffic:
         u = self.s / spacing
         seg = np.clip(u.astype(np.int64), 0, net.points.shape[1] - 2)
         t = np.clip(u - seg, 0.0, 1.0)[:, None]
-        p0, p1 = net.points[lane, seg], net.points[lane, seg + 1]
+        flat = lane * net.points.shape[1] + seg  # row of (lane, seg) in the (L * P, 2) points
+        p0, p1 = self._flat_points[flat], self._flat_points[flat + 1]
         return p0 + t * (p1 - p0), (p1 - p0) / spacing[:, None], spacing
 
     def _tangent_heading(self) -> np.ndarray:
@@ -309,10 +311,8 @@ class _Traffic:
         return np.unique(index[pairs[:, 0]] * (v + peds.shape[0]) + index[pairs[:, 1]])
 
     # --- route entries for queries on lanes -------------------------------------------------------
-    def _entries(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Sorted (key, speed, slot, lane) of every moving vehicle on its lane and projected onto its next
-        two planned lanes (s minus the length still ahead of it), so zone and leader queries see vehicles
-        that are about to arrive."""
+    def _entry_keys(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Unsorted (key = lane * _KEY + s, slot, lane) of the entries `_entries` sorts."""
         moving = np.flatnonzero(self.active & ~self.parked)
         lane, s = self.lane[moving], self.s[moving]
         n1, n2 = self.next1[moving], self.next2[moving]
@@ -326,9 +326,28 @@ class _Traffic:
         lanes = np.concatenate([lane, n1[ok1], n2[ok2], origin[ok0]])
         pos = np.concatenate([s, s1[ok1], s2[ok2], s[ok0]])
         slots = np.concatenate([moving, moving[ok1], moving[ok2], moving[ok0]])
-        key = lanes * _KEY + pos
+        return lanes * _KEY + pos, slots, lanes
+
+    def _entries(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Sorted (key, speed, slot, lane) of every moving vehicle on its lane and projected onto its next
+        two planned lanes (s minus the length still ahead of it), so zone and leader queries see vehicles
+        that are about to arrive."""
+        key, slots, lanes = self._entry_keys()
         order = np.argsort(key, kind="stable")
         return key[order], self.speed[slots[order]], slots[order], lanes[order]
+
+    def _first_on(self, rows: np.ndarray) -> np.ndarray:
+        """(E,) arc length of the first entry (as `_entries` has them) on each lane of `rows` (E,), counting
+        from rows * _KEY - 1000 on, inf where none: the first key at or after that bound, when it is on the
+        lane (lanes are shorter than _KEY / 2, so no other lane's key lies between), without sorting."""
+        key, _, lanes = self._entry_keys()
+        index = np.full(self.net.num_lanes + 1, -1)
+        index[rows] = np.arange(rows.shape[0])
+        e = index[lanes]
+        take = (e >= 0) & (key >= (rows * _KEY - 1e3)[e])
+        first = np.full(rows.shape[0], np.inf)
+        np.minimum.at(first, e[take], key[take])
+        return np.where(np.isfinite(first), first - rows * _KEY, np.inf)
 
     def _zone_state(
         self, keys: np.ndarray, speeds: np.ndarray, lanes: np.ndarray, lane: np.ndarray, enter: np.ndarray,
@@ -672,11 +691,7 @@ class _Traffic:
     def _spawn(self) -> None:
         net, rng = self.net, self.rng
         entries = net.entry_rows
-        keys, _, _, lanes = self._entries()
-        i0 = np.searchsorted(keys, entries * _KEY - 1e3)
-        first_key = keys[np.minimum(i0, keys.shape[0] - 1)] if keys.shape[0] else np.full(entries.shape[0], np.inf)
-        on_lane = (lanes[np.minimum(i0, lanes.shape[0] - 1)] == entries) if keys.shape[0] else np.zeros(entries.shape[0], bool)
-        first_s = np.where(on_lane, first_key - entries * _KEY, np.inf)
+        first_s = self._first_on(entries)
         wave = 1.0 + 0.6 * np.sin(2 * np.pi * self.time / self.cfg.inflow_period_s + self.entry_phase)
         arrive = rng.random(entries.shape[0]) < self.entry_rate * wave * DT
         pick = arrive & (first_s > 15.0)
