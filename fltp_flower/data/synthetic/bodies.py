@@ -71,6 +71,30 @@ def _box_disc_overlap(
     return out_l**2 + out_w**2 <= (radius + _EPS) ** 2
 
 
+def _pair_hits(
+    xy: np.ndarray, a: np.ndarray, b: np.ndarray, h_a: np.ndarray, h_b: np.ndarray, veh_a: np.ndarray,
+    veh_b: np.ndarray, half_l: float, half_w: float, radius: float,
+) -> np.ndarray:
+    """(M,) bool: do bodies a and b (M,) (rows of xy (P, 2); headings h_a, h_b, is-vehicle veh_a, veh_b (M,))
+    overlap? Box-box, box-disc or disc-disc test, whichever the pair is."""
+    dx, dy = xy[b, 0] - xy[a, 0], xy[b, 1] - xy[a, 1]
+    hit = np.zeros(a.shape[0], bool)
+    both = np.flatnonzero(veh_a & veh_b)
+    if both.shape[0]:
+        hit[both] = _boxes_overlap(dx[both], dy[both], h_a[both], h_b[both], half_l, half_w)
+    mixed = np.flatnonzero(veh_a != veh_b)  # the offset of the disc from the box: d (box a) or -d (box b)
+    if mixed.shape[0]:
+        box_a = veh_a[mixed]
+        hit[mixed] = _box_disc_overlap(
+            np.where(box_a, dx[mixed], -dx[mixed]), np.where(box_a, dy[mixed], -dy[mixed]),
+            np.where(box_a, h_a[mixed], h_b[mixed]), half_l, half_w, radius,
+        )
+    discs = ~veh_a & ~veh_b
+    if discs.any():
+        hit[discs] = dx[discs] ** 2 + dy[discs] ** 2 <= (2 * radius + _EPS) ** 2
+    return hit
+
+
 def overlapping_pairs(
     positions: np.ndarray,
     heading: np.ndarray,
@@ -108,25 +132,7 @@ def overlapping_pairs(
     if a.shape[0] == 0:
         return np.zeros((0, 3), np.int64)
     t, i, j = steps[a], cols[a], cols[b]
-    dx, dy = xy[b, 0] - xy[a, 0], xy[b, 1] - xy[a, 1]
-    veh_i, veh_j = is_vehicle[i], is_vehicle[j]
-    hit = np.zeros(a.shape[0], bool)
-    both = np.flatnonzero(veh_i & veh_j)
-    if both.shape[0]:
-        hit[both] = _boxes_overlap(
-            dx[both], dy[both], heading[t[both], i[both]], heading[t[both], j[both]], half_l, half_w
-        )
-    mixed = np.flatnonzero(veh_i != veh_j)  # the offset of the disc from the box: d (box i) or -d (box j)
-    if mixed.shape[0]:
-        box_i = veh_i[mixed]
-        box = np.where(box_i, i[mixed], j[mixed])
-        hit[mixed] = _box_disc_overlap(
-            np.where(box_i, dx[mixed], -dx[mixed]), np.where(box_i, dy[mixed], -dy[mixed]),
-            heading[t[mixed], box], half_l, half_w, radius,
-        )
-    discs = ~veh_i & ~veh_j
-    if discs.any():
-        hit[discs] = dx[discs] ** 2 + dy[discs] ** 2 <= (2 * radius + _EPS) ** 2
+    hit = _pair_hits(xy, a, b, heading[t, i], heading[t, j], is_vehicle[i], is_vehicle[j], half_l, half_w, radius)
     t, i, j = t[hit], i[hit], j[hit]
     out = np.column_stack([t, np.minimum(i, j), np.maximum(i, j)]).astype(np.int64)
     return out[np.lexsort((out[:, 2], out[:, 1], out[:, 0]))]
@@ -134,7 +140,21 @@ def overlapping_pairs(
 
 def overlapping(xy: np.ndarray, heading: np.ndarray, is_vehicle: np.ndarray) -> np.ndarray:
     """(P, 2) index pairs i < j of bodies at one moment (centres (N, 2), headings (N,), is_vehicle (N,)) that
-    overlap: vehicle-vehicle and vehicle-pedestrian (pedestrians walk past each other)."""
-    n = xy.shape[0]
-    pairs = overlapping_pairs(xy[None], heading[None], is_vehicle, np.ones((1, n), bool))[:, 1:]
-    return pairs[is_vehicle[pairs[:, 0]] | is_vehicle[pairs[:, 1]]]
+    overlap: vehicle-vehicle and vehicle-pedestrian (pedestrians walk past each other). Sorted; the same as
+    the vehicle pairs of `overlapping_pairs` at one step."""
+    xy = np.asarray(xy, np.float64)
+    heading = np.asarray(heading, np.float64)
+    is_vehicle = np.asarray(is_vehicle, bool)
+    if xy.shape[0] < 2:
+        return np.zeros((0, 2), np.int64)
+    half_l, half_w = 0.5 * VEHICLE_LENGTH + 0.0, 0.5 * VEHICLE_WIDTH + 0.0
+    reach = 2.0 * float(np.hypot(half_l, half_w)) + _EPS
+    a, b = _close_pairs(xy, np.zeros(xy.shape[0], np.int64), reach)
+    some_vehicle = is_vehicle[a] | is_vehicle[b]
+    a, b = a[some_vehicle], b[some_vehicle]
+    hit = _pair_hits(
+        xy, a, b, heading[a], heading[b], is_vehicle[a], is_vehicle[b], half_l, half_w, PEDESTRIAN_RADIUS + 0.0
+    )
+    i, j = np.minimum(a[hit], b[hit]), np.maximum(a[hit], b[hit])
+    order = np.lexsort((j, i))
+    return np.column_stack([i[order], j[order]]).astype(np.int64)
