@@ -542,7 +542,8 @@ class _Traffic:
         n = v + peds.count
         while True:
             xy = self.positions()
-            moved = np.linalg.norm(xy - old_xy, axis=1) > 0.02
+            motion = xy - old_xy
+            moved = np.sqrt(motion[:, 0] ** 2 + motion[:, 1] ** 2) > 0.02  # as np.linalg.norm(motion, axis=1)
             heading = np.where(moved, np.arctan2(xy[:, 1] - old_xy[:, 1], xy[:, 0] - old_xy[:, 0]), self.heading)
             fresh = self.active & ~before["active"]
             if fresh.any():

@@ -266,7 +266,8 @@ class SceneCutter:
         # coarse pass every 7th step with a margin for motion in between, then the exact test on those
         coarse = rec.positions[start : start + T : 7]
         reach = SENSOR_RANGE + 25.0
-        close = ((coarse - coarse[:, av_slot : av_slot + 1]) ** 2).sum(-1) < reach**2
+        dx, dy = (coarse[..., k] - coarse[:, av_slot : av_slot + 1, k] for k in (0, 1))
+        close = dx * dx + dy * dy < reach**2  # (8, A): the same sums as ((d ** 2).sum(-1))
         close[:, [av_slot, focal_slot]] = True
         agents = np.flatnonzero(close.any(0) & (rec.uid[start : start + T : 7] >= 0).any(0))
         av_col, focal_col = int(np.searchsorted(agents, av_slot)), int(np.searchsorted(agents, focal_slot))
