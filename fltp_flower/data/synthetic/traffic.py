@@ -118,7 +118,7 @@ class _Traffic:
     def __init__(self, net: RoadNetwork, style: CityStyle, cfg: SimConfig, rng: np.random.Generator) -> None:
         self.net, self.style, self.cfg, self.rng = net, style, cfg, rng
         self.table = conflicts_of(net)
-        self._flat_points = net.points.reshape(-1, 2)
+        self._points_x, self._points_y = (np.ascontiguousarray(net.points[..., k]).reshape(-1) for k in (0, 1))
         self._zone_rows, self._walk_rows = _csr(self.table.rows_of_lane), _csr(self.table.walk_rows_of_lane)
         self._zone_line = self.table.enter - HALF - ZONE_MARGIN  # (R,) where a vehicle stops for a zone
         self._walk_line = self.table.walk_enter - HALF - ZONE_MARGIN  # (X,) ... for a crosswalk
@@ -267,27 +267,29 @@ class _Traffic:
         moving = ~self.parked
         return profile + np.where(moving, self.bias * (1 - np.abs(self.turn_sign[lane])) + cut, 0.0)
 
-    def _frame(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Centerline point, unit tangent and arc-length spacing at each slot's (lane, s)."""
+    def _frame(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Centerline point (x, y) and unit tangent (x, y), each (V,), at each slot's (lane, s)."""
         net = self.net
         lane = np.where(self.active, self.lane, 0)
         spacing = net.spacing[lane]
         u = self.s / spacing
         seg = np.clip(u.astype(np.int64), 0, net.points.shape[1] - 2)
-        t = np.clip(u - seg, 0.0, 1.0)[:, None]
-        flat = lane * net.points.shape[1] + seg  # row of (lane, seg) in the (L * P, 2) points
-        p0, p1 = self._flat_points[flat], self._flat_points[flat + 1]
-        return p0 + t * (p1 - p0), (p1 - p0) / spacing[:, None], spacing
+        t = np.clip(u - seg, 0.0, 1.0)
+        flat = lane * net.points.shape[1] + seg  # index of point (lane, seg) in the flat (L * P,) coordinates
+        x0, y0 = self._points_x[flat], self._points_y[flat]
+        dx, dy = self._points_x[flat + 1] - x0, self._points_y[flat + 1] - y0
+        return x0 + t * dx, y0 + t * dy, dx / spacing, dy / spacing
 
     def _tangent_heading(self) -> np.ndarray:
-        _, tangent, _ = self._frame()
-        return np.where(self.active, np.arctan2(tangent[:, 1], tangent[:, 0]), 0.0)
+        _, _, tx, ty = self._frame()
+        return np.where(self.active, np.arctan2(ty, tx), 0.0)
 
     def positions(self) -> np.ndarray:
-        """(V, 2) xy of every slot (0 where inactive): centerline point at arc length s plus the lateral shift."""
-        base, tangent, _ = self._frame()
-        left = np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)
-        xy = base + left * self._shift()[:, None]
+        """(V, 2) xy of every slot (0 where inactive): centerline point at arc length s plus the lateral shift
+        along the left normal (-ty, tx)."""
+        bx, by, tx, ty = self._frame()
+        shift = self._shift()
+        xy = np.stack([bx + -ty * shift, by + tx * shift], axis=1)
         return np.where(self.active[:, None], xy, 0.0)
 
     def _green(self) -> np.ndarray:
