@@ -39,11 +39,10 @@ def _close_pairs(xy: np.ndarray, steps: np.ndarray, reach: float) -> tuple[np.nd
     total = int(count.sum())
     if total == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    a = np.repeat(np.concatenate([index, index]), count)
-    b = np.repeat(first, count) + (np.arange(total) - np.repeat(np.cumsum(count) - count, count))
-    a, b = order[a], order[b]
-    d = xy[b] - xy[a]
-    keep = ((d**2).sum(1) < reach**2) & (steps[a] == steps[b])
+    a = np.repeat(np.concatenate([order, order]), count)
+    b = order[np.repeat(first, count) + (np.arange(total) - np.repeat(np.cumsum(count) - count, count))]
+    dx, dy = xy[b, 0] - xy[a, 0], xy[b, 1] - xy[a, 1]
+    keep = (dx * dx + dy * dy < reach**2) & (steps[a] == steps[b])
     return a[keep], b[keep]
 
 
