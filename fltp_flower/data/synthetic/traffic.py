@@ -551,7 +551,7 @@ class _Traffic:
             if fresh.any():
                 heading = np.where(fresh, self._tangent_heading(), heading)
             pairs = self._overlap_keys(xy, heading, peds.positions())
-            new = pairs[~np.isin(pairs, self.pairs)]
+            new = pairs[~np.isin(pairs, self.pairs)] if self.pairs.shape[0] else pairs
             if new.shape[0] == 0:
                 self.heading = np.where(self.active, heading, 0.0)
                 self.pairs = pairs
