@@ -157,10 +157,12 @@ def read_sequence_csv(path: str | Path, vector_map: VectorMap | Mapping[str, Vec
     return replace(scene, lanes=vector_map.lanes.subset(rows))
 
 
-def write_sequence_csv(path: str | Path, scene: Scene) -> None:
+def write_sequence_csv(path: str | Path, scene: Scene, atomic: bool = True) -> None:
     """Write the valid entries of `scene` in the Argoverse layout (rows by timestamp, then track order).
 
     Floats are written with `repr` (shortest exact round trip), so read(write(scene)) reproduces the arrays.
+    `atomic=False` writes in place: only for bulk writers whose whole output counts as written once a marker
+    file of their own is (the synthetic city's `synthetic.json`).
     """
     names = [*scene.track_ids.tolist(), *scene.object_types.tolist(), scene.city]
     if any(("," in name or "\n" in name or name == "") for name in names):
@@ -172,7 +174,11 @@ def write_sequence_csv(path: str | Path, scene: Scene) -> None:
     city = scene.city
     body = "".join([f"{stamp_text[t]},{track_text[n]},{x!r},{y!r},{city}\n"
                     for t, n, x, y in zip(steps.tolist(), tracks.tolist(), xy[:, 0].tolist(), xy[:, 1].tolist())])
-    atomic_write_text(path, ",".join(CSV_COLUMNS) + "\n" + body)
+    text = ",".join(CSV_COLUMNS) + "\n" + body
+    if atomic:
+        atomic_write_text(path, text)
+    else:
+        Path(path).write_bytes(text.encode("utf-8"))
 
 
 # --------------------------------------------------------------------------------------------- vector map

@@ -177,8 +177,8 @@ def _write_chunk(job: tuple[str, ChunkSpec]) -> tuple[str, str, int]:
     root, spec = Path(job[0]), job[1]
     folder = root / spec.split / "data"
     scenes = chunk_scenes(spec, with_lanes=False)
-    for scene in scenes:
-        write_sequence_csv(folder / f"{scene.seq_id}.csv", scene)
+    for scene in scenes:  # in place: the dataset is incomplete (and rewritten) until synthetic.json is written
+        write_sequence_csv(folder / f"{scene.seq_id}.csv", scene, atomic=False)
     return spec.city, spec.split, len(scenes)
 
 
