@@ -17,6 +17,7 @@ import pandas as pd
 from scipy import stats
 
 from fltp_flower.data.files import atomic_write_text
+from fltp_flower.experiments.paper import PaperRow, paper_rows
 from fltp_flower.experiments.runner import Job, jobs
 from fltp_flower.experiments.studies import Study
 
@@ -136,6 +137,48 @@ def _markdown(df: pd.DataFrame) -> str:
     return "\n".join(lines)
 
 
+def paper_table(final: pd.DataFrame, rows: Mapping[str, PaperRow], reference_of: Callable[[str], str],
+                order: list[str]) -> pd.DataFrame:
+    """Per cell that has runs and a paper row: the paper's setting and minADE / minFDE / MR, the paper's change
+    relative to the reference cell's row (%), the mean minADE / minFDE here over seeds and the same relative
+    change here (to the reference cell's mean over its seeds)."""
+    def rel(value: float, ref: float) -> str:
+        return f"{100 * (value / ref - 1):+.1f} %"
+
+    out = []
+    for cell in order:
+        g = final[final["cell"] == cell]
+        if cell not in rows or g.empty:
+            continue
+        paper, ref_cell = rows[cell], reference_of(cell)
+        ref_paper, ref_here = rows.get(ref_cell), final[final["cell"] == ref_cell]
+        compare = cell != ref_cell
+        row: dict[str, object] = {
+            "cell": cell, "paper setting": paper.setting,
+            "paper minADE / minFDE / MR": f"{paper.minADE:.3f} / {paper.minFDE:.3f} / {paper.MR:.3f}",
+            "paper Δ minADE / minFDE": (f"{rel(paper.minADE, ref_paper.minADE)} / {rel(paper.minFDE, ref_paper.minFDE)}"
+                                        if compare and ref_paper is not None else ""),
+            "here minADE / minFDE": f"{g['minADE'].mean():.3f} / {g['minFDE'].mean():.3f}",
+            "here Δ minADE / minFDE": (f"{rel(g['minADE'].mean(), ref_here['minADE'].mean())} / "
+                                       f"{rel(g['minFDE'].mean(), ref_here['minFDE'].mean())}"
+                                       if compare and not ref_here.empty else ""),
+        }
+        out.append(row)
+    return pd.DataFrame(out)
+
+
+def _paper_section(study: Study, size: str, final: pd.DataFrame, order: list[str]) -> list[str]:
+    """The report's lines setting the cells beside the paper's numbers (none where the paper has none)."""
+    rows = paper_rows(study.name, size)
+    table = paper_table(final, rows, lambda c: study.reference_of(c, order), order)
+    if table.empty:
+        return []
+    sources = "; ".join(sorted({rows[c].table for c in table["cell"]}))
+    return [(f"Beside the paper ({sources}). Its numbers come from real Argoverse, 100 clients and up to 250 rounds, "
+             f"so compare the change relative to the reference cell (`{study.reference}` of the same group; here: "
+             "the change of the means over seeds), not the values:"), "", _markdown(table), ""]
+
+
 def _contender_section(study: Study, final: pd.DataFrame, order: list[str]) -> list[str]:
     """The report's lines on `study.contender` against each other method (none without a contender)."""
     table = contender_table(final, study.contender, order) if study.contender else pd.DataFrame()
@@ -186,7 +229,7 @@ def write_report(study: Study, size: str, seeds: list[int] | None, root: Path) -
          f"difference to the reference cell (`{study.reference}` of the same group; same seed: same partition "
          "and initial model) with a 95 % paired-t interval, `*` where it excludes 0. CV = constant velocity on "
          "the same validation scenes."), "",
-        _markdown(table), "", *_contender_section(study, final, order),
+        _markdown(table), "", *_contender_section(study, final, order), *_paper_section(study, size, final, order),
         "Figures: " + ", ".join(f"[{f}]({f})" for f in figures), "",
         f"Rebuilt by `fltp experiment report {study.name} --size {size}` from the round logs in this folder.", "",
     ])
