@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -19,7 +18,12 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from fltp_flower.flower_processes import QUIET_FLOWER_ENV, run_config_arg, stop_processes_with_home
+from fltp_flower.flower_processes import (
+    flower_env,
+    run_simulation,
+    simulation_command,
+    stop_processes_with_home,
+)
 from fltp_flower.recording.mcap_log import iter_log, read_log
 
 
@@ -30,12 +34,7 @@ def _rounds_wall_s(mcap: Path) -> float:
 
 
 def _run(env: dict[str, str], out: Path, nodes: int, **config: object) -> Path:
-    cmd = [str(Path(sys.executable).parent / "flwr"), "run", str(REPO), "--stream", "--run-config",
-           run_config_arg({**config, "output-dir": str(out)}), "--federation-config",
-           f"num-supernodes={nodes} client-resources-num-cpus=1"]
-    subprocess.run(cmd, env=env, check=True, stdout=subprocess.DEVNULL)
-    (run,) = list(out.iterdir())
-    return run
+    return run_simulation(simulation_command(REPO, {**config, "output-dir": str(out)}, nodes), env, out)
 
 
 def main() -> None:
@@ -46,8 +45,7 @@ def main() -> None:
     parser.add_argument("--data", default="synthetic:tiny")
     args = parser.parse_args()
     root = Path(tempfile.mkdtemp(prefix="bench-staleness-"))
-    env = {**os.environ, **QUIET_FLOWER_ENV, "FLWR_HOME": str(root / "flwr"), "FLTP_DATA_HOME": str(root / "data"),
-           "OMP_NUM_THREADS": "1"}
+    env = flower_env(root / "flwr", base={**os.environ, "FLTP_DATA_HOME": str(root / "data")})
     common = {"strategy": "fltp-dr", "f1": 0.5, "nu": 1, "num-server-rounds": args.rounds, "data": args.data,
               "val-size": 18, "eval-interval": args.rounds, "record-scenes": 0}
     rows = []

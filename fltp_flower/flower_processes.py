@@ -92,8 +92,8 @@ def flower_env(flwr_home: str | Path, base: Mapping[str, str] | None = None, own
     OMP_NUM_THREADS, this Python's bin folder first on PATH and, with `own_superlink`, free local SuperLink ports."""
     base = os.environ if base is None else base
     bin_dir = str(Path(sys.executable).parent)
-    env = {**base, **QUIET_FLOWER_ENV, "FLWR_HOME": str(flwr_home), "OMP_NUM_THREADS": str(threads),
-           "PATH": f"{bin_dir}:{base.get('PATH', '')}"}
+    path = ":".join(part for part in (bin_dir, base.get("PATH", "")) if part)
+    env = {**base, **QUIET_FLOWER_ENV, "FLWR_HOME": str(flwr_home), "OMP_NUM_THREADS": str(threads), "PATH": path}
     return {**env, **own_local_superlink_env()} if own_superlink else env
 
 
@@ -110,18 +110,24 @@ def simulation_command(app: str | Path, run_config: dict[str, object], supernode
 
 def run_simulation(command: list[str], env: Mapping[str, str], output_dir: Path, timeout_s: float = 4 * 3600,
                    wait_s: float = 300.0) -> Path:
-    """Run a `simulation_command` (stdout dropped) under `env`'s FLWR_HOME, wait up to `wait_s` for the run's
+    """Run a `simulation_command` (stdout dropped) under `env`'s FLWR_HOME, wait up to `wait_s` for the new run's
     `final_model.pt` under `output_dir` (`flwr run --stream` may return before the ServerApp has written it), end
-    the processes of that home (the local SuperLink), and return the run folder. CalledProcessError when `flwr run`
-    fails; RuntimeError when no finished run folder appears."""
+    the processes of that home (the local SuperLink), and return the new run folder (run folders already in
+    `output_dir` are never taken). CalledProcessError when `flwr run` fails; RuntimeError when no new finished
+    run folder appears."""
+    before = set(output_dir.glob("*"))
+
+    def finished() -> list[Path]:
+        return sorted(p.parent for p in output_dir.glob("*/final_model.pt") if p.parent not in before)
+
     try:
         subprocess.run(command, env=dict(env), check=True, stdout=subprocess.DEVNULL, timeout=timeout_s)
         deadline = time.monotonic() + wait_s
-        while time.monotonic() < deadline and not list(output_dir.glob("*/final_model.pt")):
+        while time.monotonic() < deadline and not finished():
             time.sleep(1)
     finally:
         stop_processes_with_home(env["FLWR_HOME"])
-    done = sorted(p.parent for p in output_dir.glob("*/final_model.pt"))
+    done = finished()
     if not done:
-        raise RuntimeError(f"no finished run under {output_dir} (no final_model.pt after {wait_s:.0f} s)")
+        raise RuntimeError(f"no new finished run under {output_dir} (no final_model.pt after {wait_s:.0f} s)")
     return done[-1]

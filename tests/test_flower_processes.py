@@ -18,7 +18,8 @@ def test_flower_env_is_quiet_isolated_and_on_free_ports(tmp_path: Path) -> None:
     assert env["PATH"].split(":") == [str(Path(sys.executable).parent), "/usr/bin"]  # our flwr first
     http, control = int(env["FLWR_LOCAL_SUPERLINK_HTTP_API_PORT"]), int(env["FLWR_LOCAL_CONTROL_API_PORT"])
     assert http != control and min(http, control) > 1024
-    assert "FLWR_LOCAL_SUPERLINK_HTTP_API_PORT" not in flower_env(tmp_path, base={}, own_superlink=False)
+    bare = flower_env(tmp_path, base={}, own_superlink=False)
+    assert "FLWR_LOCAL_SUPERLINK_HTTP_API_PORT" not in bare and bare["PATH"] == str(Path(sys.executable).parent)
 
 
 def test_simulation_command_is_a_plain_flwr_run() -> None:
@@ -33,10 +34,14 @@ def test_simulation_command_is_a_plain_flwr_run() -> None:
 def test_run_simulation_fails_clearly_without_a_finished_run(tmp_path: Path) -> None:
     env = flower_env(tmp_path / "home", own_superlink=False)
     (tmp_path / "out" / "torn").mkdir(parents=True)  # a run folder without final_model.pt
-    with pytest.raises(RuntimeError, match="no finished run under"):
+    with pytest.raises(RuntimeError, match="no new finished run under"):
         run_simulation([sys.executable, "-c", "pass"], env, tmp_path / "out", wait_s=0.5)
     with pytest.raises(subprocess.CalledProcessError):
         run_simulation([sys.executable, "-c", "raise SystemExit(3)"], env, tmp_path / "out", wait_s=0.5)
-    (tmp_path / "out" / "done").mkdir()
-    (tmp_path / "out" / "done" / "final_model.pt").write_bytes(b"x")
-    assert run_simulation([sys.executable, "-c", "pass"], env, tmp_path / "out") == tmp_path / "out" / "done"
+    (tmp_path / "out" / "old").mkdir()
+    (tmp_path / "out" / "old" / "final_model.pt").write_bytes(b"x")
+    with pytest.raises(RuntimeError):  # a finished run from before is not this run
+        run_simulation([sys.executable, "-c", "pass"], env, tmp_path / "out", wait_s=0.5)
+    new = tmp_path / "out" / "zz-new"
+    writes = f"import pathlib; p = pathlib.Path({str(new)!r}); p.mkdir(); (p / 'final_model.pt').write_bytes(b'y')"
+    assert run_simulation([sys.executable, "-c", writes], env, tmp_path / "out") == new

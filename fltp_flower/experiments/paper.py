@@ -1,10 +1,13 @@
 """The paper's reported numbers (`paper/fltp-dr-paper.tex`) for the cells of each study, so that a report can set
 its table beside them. The paper's values come from real Argoverse, 100 clients and up to 250 rounds (HPNet in the
-selection table, HiVT elsewhere): compare the change relative to the reference cell, not the values.
+selection table and the FLTP-DR panels of 'Consolidated', HiVT in 'Performance on Argoverse Validation Set'):
+compare the change relative to the reference cell, not the values.
 
 Where the small size scales a setting down, a cell maps to the paper row of the same role: uncertainty's
-f2 = 0.3 / 0.6 (small; f2 = 0.15 would give k2 = k1 at 10 clients) to the paper's 0.15 / 0.30, and ν = 0..3 of
-k1 = 3 to the paper's ν = 0 / 10 / 15 / 30 of 30."""
+f2 = 0.3 / 0.6 (small; f2 = 0.15 would give k2 = k1 at 10 clients) to the paper's 0.15 / 0.30; ν by its share
+of k1: ν = 0 / 1 / 3 of k1 = 3 to the paper's ν = 0 / 10 / 30 of 30 (ν = 2 of 3 has no paper row; the paper's
+ν = 15, half of k1, has no small counterpart). The same small run can sit beside two paper rows: f1-0.3 (ν = 1)
+beside Panel B's 30 % row, whose ν is 15, and nu-1 beside Panel C's ν = 10."""
 
 from __future__ import annotations
 
@@ -67,9 +70,9 @@ _NU_PAPER = {0: (0.693, 1.110, 0.114), 10: (0.690, 0.898, 0.099), 15: (0.682, 0.
 def paper_rows(study: str, size: str) -> dict[str, PaperRow]:
     """cell name -> the paper row it corresponds to, for `study` at `size` ({} when the paper reports none)."""
     if study == "selection":
-        return _SELECTION
+        return dict(_SELECTION)
     if study == "fl-vs-local":
-        return _FL_VS_LOCAL
+        return dict(_FL_VS_LOCAL)
     if study == "uncertainty":
         f2s = ("0.15", "0.30") if size == "paper" else ("0.3", "0.6")
         out = {"fltp": _FLTP_250}
@@ -79,11 +82,11 @@ def paper_rows(study: str, size: str) -> dict[str, PaperRow]:
                 out[cell] = PaperRow(f"{name} (f2 = {theirs}), round 250", *_UNCERTAINTY[(method, theirs)], _VAL)
         return out
     if study == "mixture":
-        return _MIXTURE
+        return dict(_MIXTURE)
     if study == "f1":
-        return _F1
+        return dict(_F1)
     if study == "nu":
-        ours = (0, 10, 15, 30) if size == "paper" else (0, 1, 2, 3)
+        ours = {0: 0, 10: 10, 15: 15, 30: 30} if size == "paper" else {0: 0, 1: 10, 3: 30}
         return {f"nu-{n}": PaperRow(f"ν = {p} of 30", *_NU_PAPER[p], f"{_CONSOLIDATED}, Panel C")
-                for n, p in zip(ours, (0, 10, 15, 30))}
+                for n, p in ours.items()}
     return {}

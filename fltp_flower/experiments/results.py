@@ -101,6 +101,8 @@ def summary_table(final: pd.DataFrame, reference_of: Callable[[str], str], order
 def delta_text(diff: np.ndarray) -> str:
     """"mean [low, high]" of paired differences (95 % paired t), " *" appended where the interval excludes 0;
     "mean (1 seed)" for a single pair."""
+    if diff.shape[0] == 0:
+        return "no common seed"
     mean, lo, hi = paired_interval(diff)
     if math.isnan(lo):
         return f"{mean:+.3f} (1 seed)"
@@ -140,30 +142,33 @@ def _markdown(df: pd.DataFrame) -> str:
 def paper_table(final: pd.DataFrame, rows: Mapping[str, PaperRow], reference_of: Callable[[str], str],
                 order: list[str]) -> pd.DataFrame:
     """Per cell that has runs and a paper row: the paper's setting and minADE / minFDE / MR, the paper's change
-    relative to the reference cell's row (%), the mean minADE / minFDE here over seeds and the same relative
-    change here (to the reference cell's mean over its seeds)."""
+    relative to the reference cell's row (%), and here the mean minADE / minFDE over the seeds the cell shares
+    with its reference cell (all its seeds for the reference itself) with the same relative change over those
+    seeds, so that a seed one of them lacks does not pass for a method effect."""
     def rel(value: float, ref: float) -> str:
         return f"{100 * (value / ref - 1):+.1f} %"
 
     out = []
     for cell in order:
-        g = final[final["cell"] == cell]
+        g = final[final["cell"] == cell].set_index("seed")
         if cell not in rows or g.empty:
             continue
         paper, ref_cell = rows[cell], reference_of(cell)
-        ref_paper, ref_here = rows.get(ref_cell), final[final["cell"] == ref_cell]
+        ref_paper, ref_here = rows.get(ref_cell), final[final["cell"] == ref_cell].set_index("seed")
         compare = cell != ref_cell
-        row: dict[str, object] = {
+        seeds = sorted(set(g.index) & set(ref_here.index)) if compare else sorted(g.index)
+        mine, theirs = g.loc[seeds], ref_here.loc[seeds] if compare else None
+        here = (f"{rel(mine['minADE'].mean(), theirs['minADE'].mean())} / "
+                f"{rel(mine['minFDE'].mean(), theirs['minFDE'].mean())}") if compare and seeds else ""
+        out.append({
             "cell": cell, "paper setting": paper.setting,
             "paper minADE / minFDE / MR": f"{paper.minADE:.3f} / {paper.minFDE:.3f} / {paper.MR:.3f}",
             "paper Δ minADE / minFDE": (f"{rel(paper.minADE, ref_paper.minADE)} / {rel(paper.minFDE, ref_paper.minFDE)}"
                                         if compare and ref_paper is not None else ""),
-            "here minADE / minFDE": f"{g['minADE'].mean():.3f} / {g['minFDE'].mean():.3f}",
-            "here Δ minADE / minFDE": (f"{rel(g['minADE'].mean(), ref_here['minADE'].mean())} / "
-                                       f"{rel(g['minFDE'].mean(), ref_here['minFDE'].mean())}"
-                                       if compare and not ref_here.empty else ""),
-        }
-        out.append(row)
+            "seeds": len(seeds),
+            "here minADE / minFDE": (f"{mine['minADE'].mean():.3f} / {mine['minFDE'].mean():.3f}" if seeds else ""),
+            "here Δ minADE / minFDE": here,
+        })
     return pd.DataFrame(out)
 
 
@@ -176,7 +181,7 @@ def _paper_section(study: Study, size: str, final: pd.DataFrame, order: list[str
     sources = "; ".join(sorted({rows[c].table for c in table["cell"]}))
     return [(f"Beside the paper ({sources}). Its numbers come from real Argoverse, 100 clients and up to 250 rounds, "
              f"so compare the change relative to the reference cell (`{study.reference}` of the same group; here: "
-             "the change of the means over seeds), not the values:"), "", _markdown(table), ""]
+             "the change of the means over the seeds both cells have), not the values:"), "", _markdown(table), ""]
 
 
 def _contender_section(study: Study, final: pd.DataFrame, order: list[str]) -> list[str]:

@@ -86,10 +86,10 @@ def is_finished(log: Path, rounds: int) -> bool:
         except (OSError, ValueError):
             return False
         return rounds in epochs
-    return finished_topics(log, rounds) is not None
+    return read_finished_log(log, rounds) is not None
 
 
-def finished_topics(log: Path, rounds: int) -> dict[str, list[dict]] | None:
+def read_finished_log(log: Path, rounds: int) -> dict[str, list[dict]] | None:
     """The round log's topics (`read_run_log`) when it is readable, not torn and holds the evaluation of round
     `rounds`; None otherwise (missing, unreadable, torn or partial)."""
     try:
@@ -112,7 +112,7 @@ def same_run_elsewhere(job: Job, root: Path) -> Path | None:
     size = job.log.parent.parent.name
     wanted = job.cell.run_config(job.seed)
     for other in sorted(root.glob(f"*/{size}/*/{job.log.name}")):
-        topics = None if other == job.log else finished_topics(other, job.cell.length)
+        topics = None if other == job.log else read_finished_log(other, job.cell.length)
         if topics is None:
             continue
         logged = topics["/fl/run"][0].get("config", {})

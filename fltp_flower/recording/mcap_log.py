@@ -21,7 +21,7 @@ import struct
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Self
+from typing import TYPE_CHECKING, Any
 
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader
@@ -29,6 +29,9 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import Writer
 
 from fltp_flower.data.errors import DataError, check_magic
+
+if TYPE_CHECKING:
+    from typing_extensions import Self  # typing.Self needs Python 3.11; the package supports 3.10
 
 _NUM = {"type": "number"}
 _INT = {"type": "integer"}

@@ -23,7 +23,7 @@ import os
 from collections import Counter
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Self
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import rerun as rr
@@ -51,6 +51,9 @@ from fltp_flower.recording.rerun_scenes import (
     scene_view_from_sample,
     target_to_scene,
 )
+
+if TYPE_CHECKING:
+    from typing_extensions import Self  # typing.Self needs Python 3.11; the package supports 3.10
 
 __all__ = [
     "APPLICATION_ID",

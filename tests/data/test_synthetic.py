@@ -99,7 +99,7 @@ def test_complete_dataset_is_reused_and_incomplete_one_regenerated(tmp_path):
     (tmp_path / INFO_FILE).unlink()  # as if interrupted before the end
     marker.unlink()
     (tmp_path / "train" / "data" / "999999.csv").write_text("stale")
-    torn = tmp_path / "val" / "data" / sorted(p.name for p in (tmp_path / "val" / "data").glob("*.csv"))[0]
+    torn = tmp_path / "val" / "data" / min(p.name for p in (tmp_path / "val" / "data").glob("*.csv"))
     torn.write_bytes(torn.read_bytes()[:100])  # a CSV cut off mid-write (they are written in place)
     generate_dataset(tmp_path, preset="tiny", seed=0)
     assert _files(tmp_path) == before

@@ -58,11 +58,11 @@ def run(request):
         traffic.step(peds)
         live = np.flatnonzero(traffic.active)
         steps.append(
-            dict(
-                xy=traffic.positions()[live], heading=traffic.heading[live], lane=traffic.lane[live],
-                s=traffic.s[live], parked=traffic.parked[live], uid=traffic.uid[live], ped=peds.positions(),
-                shift=traffic._shift()[live],
-            )
+            {
+                "xy": traffic.positions()[live], "heading": traffic.heading[live], "lane": traffic.lane[live],
+                "s": traffic.s[live], "parked": traffic.parked[live], "uid": traffic.uid[live], "ped": peds.positions(),
+                "shift": traffic._shift()[live],
+            }
         )
     return city, net, traffic, steps
 

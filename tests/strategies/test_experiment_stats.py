@@ -10,6 +10,7 @@ from scipy import stats
 from fltp_flower.experiments.paper import PaperRow, paper_rows
 from fltp_flower.experiments.results import (
     contender_table,
+    delta_text,
     final_rows,
     paired_interval,
     paper_table,
@@ -96,13 +97,15 @@ def test_contender_is_paired_with_every_other_method_of_its_group_only() -> None
     assert got.loc["loss/a0.1", "ΔminFDE"].startswith("-0.4") and got.loc["loss/a0.1", "ΔminFDE"].endswith("*")
     assert not got.loc["random/a1", "ΔminADE"].endswith("*") and got.loc["loss/a1", "seeds"] == 2
     assert contender_table(pd.DataFrame(rows), "nobody", order).empty
+    assert delta_text(np.array([])) == "no common seed"
 
 
 def test_paper_rows_cover_every_cell_of_the_studies_the_paper_reports() -> None:
     for name in ("selection", "fl-vs-local", "uncertainty", "mixture", "f1", "nu"):
         for size in ("small", "paper"):
-            cells = {c.name for c in get_study(name).cells(size)}
+            cells = {c.name for c in get_study(name).cells(size)} - ({"nu-2"} if size == "small" else set())
             assert cells <= set(paper_rows(name, size)), (name, size)
+    assert paper_rows("nu", "small")["nu-1"] == paper_rows("nu", "paper")["nu-10"]  # ν by its share of k1
     assert paper_rows("beyond", "small") == {}
     small, paper = paper_rows("uncertainty", "small"), paper_rows("uncertainty", "paper")
     assert small["fltp-au/f2-0.6"] == paper["fltp-au/f2-0.3"]  # the same role: the larger f2 of two
@@ -111,11 +114,12 @@ def test_paper_rows_cover_every_cell_of_the_studies_the_paper_reports() -> None:
 def test_paper_table_sets_relative_changes_side_by_side() -> None:
     rows = {"ref": PaperRow("Ref", 1.0, 2.0, 0.1), "x": PaperRow("X", 0.9, 1.0, 0.1)}
     final = pd.DataFrame([{"cell": c, "seed": s, "minADE": v + s, "minFDE": 2 * (v + s)}
-                          for c, v in (("ref", 1.0), ("x", 2.0), ("other", 5.0)) for s in (0, 2)])
+                          for c, v in (("ref", 1.0), ("x", 2.0), ("other", 5.0)) for s in (0, 2)]
+                         + [{"cell": "x", "seed": 9, "minADE": 100.0, "minFDE": 100.0}])  # a seed ref lacks
     table = paper_table(final, rows, lambda c: "ref", ["ref", "x", "other"]).set_index("cell")
     assert list(table.index) == ["ref", "x"]  # no paper row, no line
     assert table.loc["x", "paper Δ minADE / minFDE"] == "-10.0 % / -50.0 %"
-    assert table.loc["x", "here minADE / minFDE"] == "3.000 / 6.000"  # means over seeds
+    assert table.loc["x", "here minADE / minFDE"] == "3.000 / 6.000" and table.loc["x", "seeds"] == 2  # shared seeds
     assert table.loc["x", "here Δ minADE / minFDE"] == "+50.0 % / +50.0 %" and table.loc["ref", "here Δ minADE / minFDE"] == ""
 
 

@@ -371,7 +371,7 @@ class _Traffic:
     def _route_rows(
         route: np.ndarray, csr: tuple[np.ndarray, np.ndarray, np.ndarray]
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(veh, k, r) for every table row r of every route lane route[veh, k] >= 0 (route (V, 3)), in the
+        """(veh, k, r) for every table row r of every route lane route[veh, k] >= 0 (route (V, K)), in the
         order of the entries of `rows_of_lane[route]` >= 0, without building that (V, 3, C) array; `csr` is
         `_csr(rows_of_lane)`."""
         flat, start, count = csr
@@ -380,7 +380,8 @@ class _Traffic:
         n = count[lane]
         pos = np.repeat(where, n)
         first = np.repeat(start[lane], n) + (np.arange(pos.shape[0]) - np.repeat(np.cumsum(n) - n, n))
-        return pos // 3, pos % 3, flat[first]
+        width = route.shape[1]
+        return pos // width, pos % width, flat[first]
 
     def _yield_gap(self, keys, speeds, lanes, crossing_busy: np.ndarray) -> np.ndarray:
         """(V,) distance to the nearest line the vehicle must stop at for a conflict zone or a crosswalk."""
