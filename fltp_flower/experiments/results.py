@@ -90,12 +90,19 @@ def summary_table(final: pd.DataFrame, reference_of: Callable[[str], str], order
             beats = (g["minADE"] < g["cv/minADE"]) & (g["minFDE"] < g["cv/minFDE"])
             row["beats CV"] = f"{int(beats.sum())}/{len(g)}"
         if cell != reference and not ref.empty:
-            seeds = sorted(set(g.index) & set(ref.index))
+            a, b = paired_runs(final, cell, reference)
             row["reference"] = reference
             for m in ("minADE", "minFDE"):
-                row[f"Δ{m}"] = delta_text(g.loc[seeds, m].to_numpy() - ref.loc[seeds, m].to_numpy())
+                row[f"Δ{m}"] = delta_text(a[m].to_numpy() - b[m].to_numpy())
         out.append(row)
     return pd.DataFrame(out)
+
+
+def paired_runs(final: pd.DataFrame, cell: str, other: str) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """The final rows of `cell` and of `other` (indexed by seed) on the seeds both have, in seed order."""
+    mine, theirs = (final[final["cell"] == c].set_index("seed") for c in (cell, other))
+    seeds = sorted(set(mine.index) & set(theirs.index))
+    return mine.loc[seeds], theirs.loc[seeds]
 
 
 def delta_text(diff: np.ndarray) -> str:
@@ -120,13 +127,14 @@ def contender_table(final: pd.DataFrame, contender: str, order: list[str]) -> pd
         if method != contender or mine.empty:
             continue
         for other in order:
-            theirs = final[final["cell"] == other].set_index("seed")
-            seeds = sorted(set(mine.index) & set(theirs.index))
-            if other == cell or other.partition("/")[2] != group or not seeds:
+            if other == cell or other.partition("/")[2] != group:
                 continue
-            row: dict[str, object] = {"cell": cell, "against": other, "seeds": len(seeds)}
+            a, b = paired_runs(final, cell, other)
+            if a.empty:
+                continue
+            row: dict[str, object] = {"cell": cell, "against": other, "seeds": len(a)}
             for m in ("minADE", "minFDE"):
-                row[f"Δ{m}"] = delta_text(mine.loc[seeds, m].to_numpy() - theirs.loc[seeds, m].to_numpy())
+                row[f"Δ{m}"] = delta_text(a[m].to_numpy() - b[m].to_numpy())
             out.append(row)
     return pd.DataFrame(out)
 
@@ -154,10 +162,9 @@ def paper_table(final: pd.DataFrame, rows: Mapping[str, PaperRow], reference_of:
         if cell not in rows or g.empty:
             continue
         paper, ref_cell = rows[cell], reference_of(cell)
-        ref_paper, ref_here = rows.get(ref_cell), final[final["cell"] == ref_cell].set_index("seed")
-        compare = cell != ref_cell
-        seeds = sorted(set(g.index) & set(ref_here.index)) if compare else sorted(g.index)
-        mine, theirs = g.loc[seeds], ref_here.loc[seeds] if compare else None
+        ref_paper, compare = rows.get(ref_cell), cell != ref_cell
+        mine, theirs = paired_runs(final, cell, ref_cell)  # the reference itself: all its seeds
+        seeds = list(mine.index)
         here = (f"{rel(mine['minADE'].mean(), theirs['minADE'].mean())} / "
                 f"{rel(mine['minFDE'].mean(), theirs['minFDE'].mean())}") if compare and seeds else ""
         out.append({
