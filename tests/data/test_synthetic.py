@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import multiprocessing
+import re
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -18,13 +20,17 @@ from fltp_flower.data.scene import NO_LANE, NUM_STEPS, Scene
 from fltp_flower.data.synthetic import (
     CITIES,
     CITY_STYLES,
+    GENERATOR_VERSION,
     INFO_FILE,
     PRESETS,
+    VERSION_DIGESTS,
     city_network,
+    dataset_digest,
     generate_dataset,
     generate_scenes,
     read_info,
 )
+from fltp_flower.data.synthetic.fingerprint import DIGEST_PRESET, DIGEST_SEED
 from fltp_flower.data.synthetic.generate import chunk_scenes, plan_chunks
 from fltp_flower.data.synthetic.roads import NetworkBuilder
 from fltp_flower.data.synthetic.traffic import DT, VEHICLE_LENGTH, SimConfig, _Traffic
@@ -60,6 +66,43 @@ def test_same_seed_gives_identical_bytes_for_any_worker_count(tiny, tmp_path):
     first, second = _files(tiny), _files(tmp_path)
     assert first.keys() == second.keys()
     assert [k for k in first if first[k] != second[k]] == []
+
+
+def test_generator_version_names_what_it_writes(tiny):
+    """Caches are reused by GENERATOR_VERSION alone: output that changes without a new version is stale data."""
+    assert (DIGEST_PRESET, DIGEST_SEED) == ("tiny", 0)  # what the `tiny` fixture wrote
+    assert dataset_digest(tiny) == VERSION_DIGESTS[GENERATOR_VERSION], (
+        "the synthetic city's files changed: bump GENERATOR_VERSION, record the new digest in VERSION_DIGESTS "
+        "(fltp_flower/data/synthetic/fingerprint.py) and rebuild the shipped checkpoint (pretrained/README.md)")
+
+
+def test_digest_ignores_last_bit_map_noise_but_not_changes(tiny, tmp_path):
+    copy = tmp_path / "copy"
+    shutil.copytree(tiny, copy)
+    base = dataset_digest(copy)
+    xml = min((copy / "map_files").glob("*.xml"))
+    text = xml.read_text()
+    match = re.search(r' x="([^"]+)"', text)
+    assert match is not None
+    x = float(match.group(1))
+
+    def with_x(value: float) -> str:
+        return digest_of(text[: match.start(1)] + repr(value) + text[match.end(1):])
+
+    def digest_of(new_text: str) -> str:
+        xml.write_text(new_text)
+        return dataset_digest(copy)
+
+    assert with_x(x + 1e-12) == base  # a last-bits difference, as between numpy's SIMD paths
+    assert with_x(x + 1e-3) != base
+    xml.write_text(text)
+    csv = min((copy / "val" / "data").glob("*.csv"))
+    csv.write_bytes(csv.read_bytes().replace(b"0", b"1", 1))
+    assert dataset_digest(copy) != base
+    csv.unlink()
+    assert dataset_digest(copy) != base
+    with pytest.raises(FileNotFoundError, match="no sequence CSVs"):
+        dataset_digest(tmp_path / "empty")
 
 
 def test_different_seed_gives_different_sequences(tiny, tmp_path):

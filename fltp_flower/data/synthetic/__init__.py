@@ -1,10 +1,11 @@
 """The built-in synthetic benchmark: two cities (URBAN grid, SUBURB arterials) written as Argoverse v1.1 files.
 
 `generate_dataset(root, preset)` writes maps, train/val CSVs and `synthetic.json`; `generate_scenes(city, n)`
-returns scenes in memory.
+returns scenes in memory; `dataset_digest(root)` fingerprints a written dataset (the same on every CPU).
 """
 
 from fltp_flower.data.synthetic.cities import CITIES, CITY_STYLES, city_network
+from fltp_flower.data.synthetic.fingerprint import VERSION_DIGESTS, dataset_digest
 from fltp_flower.data.synthetic.generate import (
     GENERATOR_VERSION,
     INFO_FILE,
@@ -22,9 +23,11 @@ __all__ = [
     "GENERATOR_VERSION",
     "INFO_FILE",
     "PRESETS",
+    "VERSION_DIGESTS",
     "DatasetInfo",
     "Preset",
     "city_network",
+    "dataset_digest",
     "generate_dataset",
     "generate_scenes",
     "get_preset",
