@@ -11,7 +11,6 @@ from __future__ import annotations
 import os
 import re
 import shutil
-import socket
 import subprocess
 import sys
 import tempfile
@@ -23,11 +22,15 @@ from pathlib import Path
 from fltp_flower.data.errors import DataError
 from fltp_flower.data.files import atomic_write, atomic_write_text
 from fltp_flower.experiments.studies import Cell, Study
-from fltp_flower.flower_processes import QUIET_FLOWER_ENV, run_config_arg, stop_processes_with_home
+from fltp_flower.flower_processes import (
+    flower_env,
+    own_local_superlink_env,
+    simulation_command,
+    stop_processes_with_home,
+)
 from fltp_flower.recording.mcap_log import read_run_log
 
 REPO = Path(__file__).resolve().parents[2]
-LOCAL_SUPERLINK_PORT = 39091  # where `flwr run` starts its local SuperLink
 FINAL_OUTPUT_WAIT_S = 300.0  # after `flwr run --stream` returns: the longest wait for the run's last outputs
 _ROUND = re.compile(r"\[ROUND (\d+)/(\d+)\]")
 
@@ -50,10 +53,7 @@ class Job:
                    "--lr", str(c["lr"]), "--seed", str(self.seed), "--val-size", str(c["val-size"]),
                    "--manifest", str(manifest or "<manifest>"), "--out", str(out or "<out>"), "--threads", "2"]
             return cmd + (["--client", str(c["client"])] if "client" in c else [])
-        return [str(Path(sys.executable).parent / "flwr"), "run", str(app), "--stream",
-                "--run-config", run_config_arg(self.cell.run_config(self.seed)),
-                "--federation-config", (f"num-supernodes={self.cell.clients} client-resources-num-cpus=1 "
-                                        f"init-args-num-cpus={ray_cpus(self.cell)}")]
+        return simulation_command(app, self.cell.run_config(self.seed), self.cell.clients, ray_cpus(self.cell))
 
 
 def ray_cpus(cell: Cell, cores: int | None = None) -> int:
@@ -127,8 +127,7 @@ def run_job(job: Job, flwr_home: Path, runs: Path, progress: Callable[[str], Non
     """Run one job under `flwr_home` (its local SuperLink writes run folders into `runs`); copy the round log
     to `job.log` (and, with `keep_model`, the final global model there) and delete the run folder (weights).
     RuntimeError naming the job when the run fails."""
-    env = {**(os.environ if base_env is None else base_env), **QUIET_FLOWER_ENV, "FLWR_HOME": str(flwr_home), "FLTP_RUNS_HOME": str(runs),
-           "OMP_NUM_THREADS": "1"}
+    env = {**flower_env(flwr_home, base_env, own_superlink=False), "FLTP_RUNS_HOME": str(runs)}
     rounds = int(job.cell.config["num-server-rounds"])
     before = set(runs.glob("*")) if runs.exists() else set()
     started = time.monotonic()
@@ -193,8 +192,8 @@ def run_study(study: Study, size: str, seeds: list[int] | None, root: Path,
               flwr_home: Path | None = None, runs: Path | None = None,
               base_env: Mapping[str, str] | None = None, keep_models: Path | None = None) -> list[Job]:
     """Run the jobs whose logs are missing (or torn); returns every job of the study. Without `flwr_home`
-    the study gets a Flower home of its own, and the local SuperLink it starts is stopped at the end (by
-    PID); with one (and its SuperLink's `runs` folder) that SuperLink is used and left running. With
+    the study gets a Flower home of its own, and the local SuperLink it starts (on free ports) is stopped at the
+    end (by PID); with one (and its SuperLink's `runs` folder) that SuperLink is used and left running. With
     `keep_models`, each federated run's final global model is kept as `kept_model_path(...)` under it."""
     todo = jobs(study, size, seeds, root)
     left = [j for j in todo if not is_finished(j.log, j.cell.length)]
@@ -212,9 +211,8 @@ def run_study(study: Study, size: str, seeds: list[int] | None, root: Path,
     scratch = Path(tempfile.mkdtemp(prefix="fltp-exp-")) if own else None
     home = scratch / "flwr-home" if scratch else flwr_home
     runs_dir = scratch / "runs" if scratch else (runs or Path(tempfile.mkdtemp(prefix="fltp-exp-runs-")))
-    if own and _port_open(LOCAL_SUPERLINK_PORT):
-        raise RuntimeError(f"a local SuperLink already listens on 127.0.0.1:{LOCAL_SUPERLINK_PORT} (another run, "
-                           "or `make run` left it: `make stop` ends it); the study needs its own")
+    if own:  # its local SuperLink on free ports, the same for every job: beside `make run` or another study
+        base_env = {**(os.environ if base_env is None else base_env), **own_local_superlink_env()}
     durations: list[float] = []
     try:
         for i, job in enumerate(left, 1):
@@ -241,11 +239,6 @@ def kept_model_path(keep_models: Path, job: Job, root: Path) -> Path:
     """Where `--keep-models DIR` keeps a job's final global model: its round log's path under DIR instead of
     the study root, `.pt` instead of `.mcap` (DIR/<study>/<size>/<cell>/seed<k>-<key>.pt)."""
     return keep_models / job.log.relative_to(root).with_suffix(".pt")
-
-
-def _port_open(port: int) -> bool:
-    with socket.socket() as s:
-        return s.connect_ex(("127.0.0.1", port)) == 0
 
 
 def _quote(arg: str) -> str:

@@ -4,6 +4,8 @@ the logs alone."""
 
 from __future__ import annotations
 
+import socket
+
 import pandas as pd
 import pytest
 import torch
@@ -13,6 +15,7 @@ from fltp_flower.experiments.runner import is_finished, jobs, kept_model_path, r
 from fltp_flower.experiments.studies import get_study
 
 pytestmark = pytest.mark.slow
+DEFAULT_SUPERLINK_PORT = 39091  # where `flwr run` starts its local SuperLink unless told otherwise
 
 
 def test_smoke_study_runs_skips_finished_cells_and_rebuilds_its_report(flower, tmp_path) -> None:
@@ -55,3 +58,15 @@ def test_smoke_study_runs_skips_finished_cells_and_rebuilds_its_report(flower, t
     torn = jobs(study, "smoke", None, root)[1].log
     torn.write_bytes(torn.read_bytes()[:120])
     assert not is_finished(torn, 2)  # a torn log is re-run by the next `run`
+
+    # ... by a study with a Flower home of its own, beside another local SuperLink on the default port: its
+    # own SuperLink listens on free ports
+    with socket.socket() as other:
+        try:
+            other.bind(("127.0.0.1", DEFAULT_SUPERLINK_PORT))
+            other.listen()
+        except OSError:  # already taken (a `make run` or a study on this machine): just as good
+            pass
+        rerun: list[str] = []
+        run_study(study, "smoke", None, root, echo=rerun.append, base_env=flower.env)
+    assert rerun[0] == "[experiment] smoke (smoke): 3 runs, 2 already done" and is_finished(torn, 2)
