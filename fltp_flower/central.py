@@ -129,14 +129,24 @@ def load_checkpoint(path: Path, family_of: object) -> tuple[ModelFamily, torch.n
     """A model from a `last.pt`/`best.pt` written here; `family_of(name)` gives its ModelFamily. DataError
     naming the file when it is missing, empty, unreadable (truncated, random bytes) or not such a checkpoint."""
     path = Path(path)
-    state = read_checkpoint_file(path)
-    if not isinstance(state, dict) or not isinstance(state.get("model_name"), str) or "model" not in state:
-        raise DataError(path, "not an fltp checkpoint (no model_name and model entries)")
+    name, weights = checkpoint_entries(path, read_checkpoint_file(path))
     try:
-        family = family_of(state["model_name"])  # type: ignore[operator]
+        family = family_of(name)  # type: ignore[operator]
     except (KeyError, ValueError) as exc:
-        raise DataError(path, f"unknown model {state['model_name']!r} ({exc})") from None
-    return family, fit_weights(path, family, state["model"])
+        raise DataError(path, f"unknown model {name!r} ({exc})") from None
+    return family, fit_weights(path, family, weights)
+
+
+def checkpoint_entries(path: Path, state: object, bare_model: str | None = None) -> tuple[str, object]:
+    """(model name, weights) of a checkpoint object read from `path`: a dict with `model_name` and `model`
+    entries or, with `bare_model`, also a bare state_dict (a run's final_model.pt), taken as that model's.
+    DataError naming `path` for anything else."""
+    if isinstance(state, dict) and isinstance(state.get("model_name"), str) and "model" in state:
+        return state["model_name"], state["model"]
+    if bare_model is not None and isinstance(state, dict) and state and all(torch.is_tensor(v) for v in state.values()):
+        return bare_model, state
+    raise DataError(path, "not an fltp checkpoint (no model_name and model entries"
+                    + (", and not a state_dict)" if bare_model is not None else ")"))
 
 
 def fit_weights(path: Path, family: ModelFamily, weights: object) -> torch.nn.Module:

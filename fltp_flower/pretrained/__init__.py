@@ -52,17 +52,11 @@ def resolve_init(init: str) -> Path:
 def load_init(init: str, model: str) -> dict[str, torch.Tensor]:
     """The weights (a state_dict) a run of `model` starts from with `init`. DataError naming the file and the
     problem when it is missing, empty, unreadable, not a checkpoint, of another model, or its weights do not fit."""
-    from fltp_flower.central import fit_weights, read_checkpoint_file
+    from fltp_flower.central import checkpoint_entries, fit_weights, read_checkpoint_file
     from fltp_flower.models.registry import model_family
 
     path = resolve_init(init)
-    state = read_checkpoint_file(path)
-    if isinstance(state, dict) and isinstance(state.get("model_name"), str) and "model" in state:
-        name, weights = state["model_name"], state["model"]
-    elif isinstance(state, dict) and state and all(torch.is_tensor(v) for v in state.values()):
-        name, weights = model, state  # a bare state_dict (a run's final_model.pt)
-    else:
-        raise DataError(path, "not an fltp checkpoint (no model_name and model entries, and not a state_dict)")
+    name, weights = checkpoint_entries(path, read_checkpoint_file(path), bare_model=model)
     if name != model:
         raise DataError(path, f"a {name} checkpoint, but the run's model is {model}")
     return fit_weights(path, model_family(model), weights).state_dict()
