@@ -49,17 +49,16 @@ class ClientInfo:
     public_key: str = ""  # sha256 of the SuperNode public key it registered from ("" when the grid shows none)
 
 
-def send_and_receive(grid: Grid, messages: list[Message], timeout: float | None, poll_s: float,
-                     max_in_flight: int | None = None,
-                     on_reply: Callable[[int, Message], None] | None = None,
-                     in_order: bool = False, max_held: int | None = None) -> list[Message]:
+def send_and_receive(grid: Grid, messages: list[Message], on_reply: Callable[[int, Message], None],
+                     timeout: float | None, poll_s: float, max_in_flight: int | None = None,
+                     in_order: bool = False, max_held: int | None = None) -> None:
     """Push `messages` and pull their replies every `poll_s` until all came or `timeout` s passed (None: no
     limit): `Grid.send_and_receive` with our own poll interval (Flower's deployment grid sleeps 3 s). With
     `max_in_flight`, at most that many are pushed and not yet answered at a time, in their order (the next is
     pushed when a reply comes): Flower's simulation engine scans every stored message for every node each
     0.1 s, so pushing all C at once costs C² per scan. `on_reply(i, reply)` runs for each reply to messages[i]
-    as it is pulled (the server's per-reply work overlaps the wait for the others); the replies are then not
-    kept or returned. With `in_order`, replies are handed over (to `on_reply`, or returned) in message order: one
+    as it is pulled (the server's per-reply work overlaps the wait for the others); no reply is kept here once
+    handed over. With `in_order`, replies are handed to `on_reply` in message order: one
     that comes early is held until those before it came; with `max_held`, no message is pushed while that many
     are held, so at most that many replies are ever kept. At the timeout the held ones are handed over in order,
     skipping the missing."""
@@ -69,14 +68,6 @@ def send_and_receive(grid: Grid, messages: list[Message], timeout: float | None,
     pending: dict[str, int] = {}  # message id (set by the push) -> index in `messages`
     held: dict[int, Message] = {}  # in_order: answered, waiting for an earlier message's reply
     next_index = 0  # in_order: the next index to hand over
-    replies: list[Message] = []
-
-    def hand_over(index: int, reply: Message) -> None:
-        if on_reply is None:
-            replies.append(reply)
-        else:  # handled now and not kept: its arrays are freed once on_reply is done
-            on_reply(index, reply)
-
     while queue or pending:
         room = limit - len(pending)
         if max_held is not None:
@@ -91,19 +82,18 @@ def send_and_receive(grid: Grid, messages: list[Message], timeout: float | None,
             if index is None:
                 continue
             if not in_order:
-                hand_over(index, reply)
+                on_reply(index, reply)
                 continue
             held[index] = reply
             while next_index in held:
-                hand_over(next_index, held.pop(next_index))
+                on_reply(next_index, held.pop(next_index))
                 next_index += 1
         if not (queue or pending) or (end is not None and time.monotonic() >= end):
             break
         if not got or not queue:
             time.sleep(poll_s)
     for index in sorted(held):  # after a timeout: those behind a message that never got a reply
-        hand_over(index, held.pop(index))
-    return replies
+        on_reply(index, held.pop(index))
 
 
 def in_flight_limit(grid: Grid, max_in_flight: int) -> int | None:
@@ -232,7 +222,7 @@ class FLTPStrategy(FedAvg):
         if messages:
             limit = in_flight_limit(grid, self.max_in_flight)
             held = None if limit is None or not in_order else HELD_PER_IN_FLIGHT * limit
-            send_and_receive(grid, messages, timeout, self.poll_interval, limit, on_reply=take, in_order=in_order,
+            send_and_receive(grid, messages, take, timeout, self.poll_interval, limit, in_order=in_order,
                              max_held=held)
         for cid in ids:
             if cid not in ok and cid not in failed:

@@ -45,6 +45,13 @@ class DelayedGrid:
         return got
 
 
+def _replies(grid: DelayedGrid, messages: list[Message], **kwargs: object) -> list[Message]:
+    """send_and_receive's replies, in the order it handed them over."""
+    got: list[Message] = []
+    send_and_receive(grid, messages, lambda i, r: got.append(r), **kwargs)  # type: ignore[arg-type]
+    return got
+
+
 def _messages(n: int) -> list[Message]:
     set_task_identity(run_id=3, node_id=1)
     return [Message(RecordDict(), dst_node_id=100 + i, message_type="query.values") for i in range(n)]
@@ -52,7 +59,7 @@ def _messages(n: int) -> list[Message]:
 
 def test_a_bound_keeps_at_most_that_many_in_flight_and_all_replies_come_in_order() -> None:
     grid = DelayedGrid()
-    replies = send_and_receive(grid, _messages(10), timeout=10.0, poll_s=0.001, max_in_flight=3)  # type: ignore[arg-type]
+    replies = _replies(grid, _messages(10), timeout=10.0, poll_s=0.001, max_in_flight=3)
     assert grid.most_in_flight == 3
     assert grid.pushed == [100 + i for i in range(10)]
     assert sorted(int(r.content["metrics"]["node"]) for r in replies) == [100 + i for i in range(10)]
@@ -60,13 +67,13 @@ def test_a_bound_keeps_at_most_that_many_in_flight_and_all_replies_come_in_order
 
 def test_without_a_bound_all_are_pushed_at_once() -> None:
     grid = DelayedGrid()
-    replies = send_and_receive(grid, _messages(10), timeout=10.0, poll_s=0.001)  # type: ignore[arg-type]
+    replies = _replies(grid, _messages(10), timeout=10.0, poll_s=0.001)
     assert grid.most_in_flight == 10 and len(replies) == 10
 
 
 def test_a_node_that_never_answers_holds_one_slot_until_the_timeout() -> None:
     grid = DelayedGrid(silent={101})
-    replies = send_and_receive(grid, _messages(6), timeout=0.5, poll_s=0.001, max_in_flight=2)  # type: ignore[arg-type]
+    replies = _replies(grid, _messages(6), timeout=0.5, poll_s=0.001, max_in_flight=2)
     assert grid.pushed == [100 + i for i in range(6)]  # the others went on through the one free slot
     assert sorted(int(r.content["metrics"]["node"]) for r in replies) == [100, 102, 103, 104, 105]
 
@@ -111,22 +118,22 @@ def test_in_order_hands_replies_over_in_message_order_holding_at_most_the_bound(
     for seed in range(5):
         handed: list[int] = []
         grid = ShuffledGrid(seed, handed)
-        send_and_receive(grid, _messages(40), timeout=10.0, poll_s=0.0, max_in_flight=2,  # type: ignore[arg-type]
-                         on_reply=lambda i, r, got=handed: got.append(i), in_order=True, max_held=3)
+        send_and_receive(grid, _messages(40), lambda i, r, got=handed: got.append(i),  # type: ignore[arg-type]
+                         timeout=10.0, poll_s=0.0, max_in_flight=2, in_order=True, max_held=3)
         assert handed == list(range(40))
         assert grid.most_in_flight <= 2 and grid.most_outstanding <= 2 + 3  # in flight + held early, never more
     handed = []
     grid = ShuffledGrid(0, handed)
-    send_and_receive(grid, _messages(40), timeout=10.0, poll_s=0.0, max_in_flight=4,  # type: ignore[arg-type]
-                     on_reply=lambda i, r: handed.append(i))
+    send_and_receive(grid, _messages(40), lambda i, r: handed.append(i),  # type: ignore[arg-type]
+                     timeout=10.0, poll_s=0.0, max_in_flight=4)
     assert sorted(handed) == list(range(40)) and handed != list(range(40))  # without it: arrival order
 
 
 def test_in_order_skips_a_message_that_never_got_a_reply_at_the_timeout() -> None:
     handed: list[int] = []
     grid = ShuffledGrid(1, handed, silent={101})
-    send_and_receive(grid, _messages(8), timeout=0.3, poll_s=0.001, max_in_flight=2,  # type: ignore[arg-type]
-                     on_reply=lambda i, r: handed.append(i), in_order=True, max_held=3)
+    send_and_receive(grid, _messages(8), lambda i, r: handed.append(i),  # type: ignore[arg-type]
+                     timeout=0.3, poll_s=0.001, max_in_flight=2, in_order=True, max_held=3)
     # 1 never answers: the three behind it are held and no more is pushed until the timeout, then handed over in order
     assert handed == [0, 2, 3, 4] and grid.pushed == [100 + i for i in range(5)]
 
