@@ -35,11 +35,11 @@ def _fail(message: str) -> None:
 def generate(out: Path = typer.Option(..., help="dataset root to write"), preset: str = "default", seed: int = 0,
              workers: int = 1) -> None:
     """Write the synthetic city as Argoverse v1.1 files (maps, train/val CSVs)."""
-    from fltp_flower.data.synthetic import dataset_digest, generate_dataset
+    from fltp_flower.data.synthetic import generate_dataset
 
     info = generate_dataset(out, preset, seed=seed, workers=workers, progress=True)
     typer.echo(f"wrote {info.total('train')} train + {info.total('val')} val scenes to {out}: {info.counts}")
-    typer.echo(f"digest {dataset_digest(out)} (city version {info.version}; compare it across machines)")
+    typer.echo(f"digest {info.digest} (city version {info.version}; compare it across machines)")
 
 
 @data_app.command("ingest")

@@ -211,9 +211,8 @@ def run_study(study: Study, size: str, seeds: list[int] | None, root: Path,
     scratch = Path(tempfile.mkdtemp(prefix="fltp-exp-")) if own else None
     home = scratch / "flwr-home" if scratch else flwr_home
     runs_dir = scratch / "runs" if scratch else (runs or Path(tempfile.mkdtemp(prefix="fltp-exp-runs-")))
-    if own:  # its local SuperLink on free ports, the same for every job: beside `make run` or another study
-        base_env = {**(os.environ if base_env is None else base_env), **own_local_superlink_env()}
     durations: list[float] = []
+    ports: dict[str, str] | None = None
     try:
         for i, job in enumerate(left, 1):
             eta = "" if not durations else f", ETA {sum(durations) / len(durations) * (len(left) - i + 1) / 60:.0f} min"
@@ -224,8 +223,11 @@ def run_study(study: Study, size: str, seeds: list[int] | None, root: Path,
             if job.cell.central:
                 run_central_job(job, say, base_env)
             else:
+                if own and ports is None:  # its SuperLink on free ports, picked as the first run starts it and
+                    ports = own_local_superlink_env()  # kept for every run: beside `make run` or another study
                 keep = None if keep_models is None else kept_model_path(keep_models, job, root)
-                run_job(job, home, runs_dir, say, timeout_s, base_env, keep)
+                env = base_env if ports is None else {**(os.environ if base_env is None else base_env), **ports}
+                run_job(job, home, runs_dir, say, timeout_s, env, keep)
             durations.append(time.monotonic() - started)
             echo(f"[experiment] done in {durations[-1]:.0f} s -> {job.log}")
     finally:

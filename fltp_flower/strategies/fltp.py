@@ -49,7 +49,7 @@ class ClientInfo:
     public_key: str = ""  # sha256 of the SuperNode public key it registered from ("" when the grid shows none)
 
 
-def send_and_receive(grid: Grid, messages: list[Message], on_reply: Callable[[int, Message], None],
+def send_and_receive(grid: Grid, messages: list[Message], on_reply: Callable[[int, Message], None], *,
                      timeout: float | None, poll_s: float, max_in_flight: int | None = None,
                      in_order: bool = False, max_held: int | None = None) -> None:
     """Push `messages` and pull their replies every `poll_s` until all came or `timeout` s passed (None: no
@@ -58,10 +58,10 @@ def send_and_receive(grid: Grid, messages: list[Message], on_reply: Callable[[in
     pushed when a reply comes): Flower's simulation engine scans every stored message for every node each
     0.1 s, so pushing all C at once costs C² per scan. `on_reply(i, reply)` runs for each reply to messages[i]
     as it is pulled (the server's per-reply work overlaps the wait for the others); no reply is kept here once
-    handed over. With `in_order`, replies are handed to `on_reply` in message order: one
-    that comes early is held until those before it came; with `max_held`, no message is pushed while that many
-    are held, so at most that many replies are ever kept. At the timeout the held ones are handed over in order,
-    skipping the missing."""
+    handed over. With `in_order`, replies are handed to `on_reply` in message order: one that comes early is
+    held until those before it came; with `max_held`, no message is pushed while that many are held, so at most
+    that many replies are ever kept. At the timeout the held ones are handed over in order, skipping the
+    missing."""
     end = None if timeout is None else time.monotonic() + timeout
     queue = list(enumerate(messages))
     limit = len(queue) if max_in_flight is None else max(1, max_in_flight)
@@ -222,8 +222,8 @@ class FLTPStrategy(FedAvg):
         if messages:
             limit = in_flight_limit(grid, self.max_in_flight)
             held = None if limit is None or not in_order else HELD_PER_IN_FLIGHT * limit
-            send_and_receive(grid, messages, take, timeout, self.poll_interval, limit, in_order=in_order,
-                             max_held=held)
+            send_and_receive(grid, messages, take, timeout=timeout, poll_s=self.poll_interval, max_in_flight=limit,
+                             in_order=in_order, max_held=held)
         for cid in ids:
             if cid not in ok and cid not in failed:
                 failed[cid] = "no reply before the timeout"

@@ -45,7 +45,7 @@ def _files(root: Path) -> dict[str, bytes]:
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("tiny0")
-    generate_dataset(root, preset="tiny", seed=0)
+    generate_dataset(root, preset=DIGEST_PRESET, seed=DIGEST_SEED)  # tiny, seed 0: also the pinned digest's
     return root
 
 
@@ -70,10 +70,13 @@ def test_same_seed_gives_identical_bytes_for_any_worker_count(tiny, tmp_path):
 
 def test_generator_version_names_what_it_writes(tiny):
     """Caches are reused by GENERATOR_VERSION alone: output that changes without a new version is stale data."""
-    assert (DIGEST_PRESET, DIGEST_SEED) == ("tiny", 0)  # what the `tiny` fixture wrote
-    assert dataset_digest(tiny) == VERSION_DIGESTS[GENERATOR_VERSION], (
-        "the synthetic city's files changed: bump GENERATOR_VERSION, record the new digest in VERSION_DIGESTS "
-        "(fltp_flower/data/synthetic/fingerprint.py) and rebuild the shipped checkpoint (pretrained/README.md)")
+    info = read_info(tiny)
+    assert info is not None and info.digest == dataset_digest(tiny)  # synthetic.json records what was written
+    assert dataset_digest(tiny) == VERSION_DIGESTS.get(GENERATOR_VERSION), (
+        f"the synthetic city's files differ from what GENERATOR_VERSION {GENERATOR_VERSION} wrote when pinned: "
+        "if the generator changed, bump GENERATOR_VERSION, record the new digest in VERSION_DIGESTS "
+        "(fltp_flower/data/synthetic/fingerprint.py) and rebuild the shipped checkpoint (pretrained/README.md); "
+        "if not, this platform or numpy version simulates another city (compare `fltp data generate` digests)")
 
 
 def test_digest_ignores_last_bit_map_noise_but_not_changes(tiny, tmp_path):
@@ -95,6 +98,8 @@ def test_digest_ignores_last_bit_map_noise_but_not_changes(tiny, tmp_path):
 
     assert with_x(x + 1e-12) == base  # a last-bits difference, as between numpy's SIMD paths
     assert with_x(x + 1e-3) != base
+    assert digest_of(text.replace(' y="', ' y="1', 1)) != base  # y as well
+    assert digest_of(text.replace('id="', 'id="9', 1)) != base  # not only coordinates
     xml.write_text(text)
     csv = min((copy / "val" / "data").glob("*.csv"))
     csv.write_bytes(csv.read_bytes().replace(b"0", b"1", 1))
@@ -146,6 +151,12 @@ def test_complete_dataset_is_reused_and_incomplete_one_regenerated(tmp_path):
     torn.write_bytes(torn.read_bytes()[:100])  # a CSV cut off mid-write (they are written in place)
     generate_dataset(tmp_path, preset="tiny", seed=0)
     assert _files(tmp_path) == before
+    mtime = marker.stat().st_mtime_ns
+    info = (tmp_path / INFO_FILE).read_text()  # a synthetic.json from before digests were recorded
+    (tmp_path / INFO_FILE).write_text(re.sub(r'\n  "digest": "[0-9a-f]*",', "", info))
+    assert read_info(tmp_path).digest == ""  # type: ignore[union-attr]
+    generate_dataset(tmp_path, preset="tiny", seed=0)
+    assert marker.stat().st_mtime_ns != mtime and _files(tmp_path) == before  # regenerated, the same files
 
 
 def _generate_tiny(root: str) -> None:

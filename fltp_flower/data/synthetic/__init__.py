@@ -1,7 +1,7 @@
 """The built-in synthetic benchmark: two cities (URBAN grid, SUBURB arterials) written as Argoverse v1.1 files.
 
 `generate_dataset(root, preset)` writes maps, train/val CSVs and `synthetic.json`; `generate_scenes(city, n)`
-returns scenes in memory; `dataset_digest(root)` fingerprints a written dataset (the same on every CPU).
+returns scenes in memory; `dataset_digest(root)` fingerprints a written dataset (recorded in its `synthetic.json`).
 """
 
 from fltp_flower.data.synthetic.cities import CITIES, CITY_STYLES, city_network

@@ -23,6 +23,7 @@ from fltp_flower.data.argoverse_v1 import VectorMap, write_sequence_csv, write_v
 from fltp_flower.data.files import atomic_write_text, file_lock
 from fltp_flower.data.scene import Scene
 from fltp_flower.data.synthetic.cities import CITIES, CITY_STYLES, city_network
+from fltp_flower.data.synthetic.fingerprint import dataset_digest
 from fltp_flower.data.synthetic.presets import Preset, get_preset
 from fltp_flower.data.synthetic.traffic import SimConfig, simulate
 from fltp_flower.data.synthetic.windows import SceneCutter
@@ -47,6 +48,7 @@ class DatasetInfo:
     version: str
     counts: dict[str, dict[str, int]]
     city_ids: dict[str, int]
+    digest: str = ""  # dataset_digest of the files as written ("" in a synthetic.json from before 2026-12-21)
 
     def total(self, split: str) -> int:
         return sum(per_split.get(split, 0) for per_split in self.counts.values())
@@ -61,6 +63,7 @@ class DatasetInfo:
                     "seed": self.seed,
                     "counts": self.counts,
                     "city_ids": self.city_ids,
+                    "digest": self.digest,
                 },
                 indent=2,
                 sort_keys=True,
@@ -194,6 +197,7 @@ def read_info(root: str | Path) -> DatasetInfo | None:
             version=str(raw["version"]),
             counts={c: {s: int(k) for s, k in v.items()} for c, v in raw["counts"].items()},
             city_ids={c: int(i) for c, i in raw["city_ids"].items()},
+            digest=str(raw.get("digest", "")),
         )
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
         return None
@@ -230,9 +234,10 @@ def generate_dataset(
 ) -> DatasetInfo:
     """Write the synthetic dataset `preset` (a name in `PRESETS`, or a `Preset`) at `root` and return its info.
 
-    A complete dataset of the same preset (name and sizes), seed and generator version is reused as it
-    is; anything else at `root` from an earlier synthetic run (CSVs in the split folders, our map files) is
-    replaced. Same seed -> byte-identical files, for any `workers`.
+    A complete dataset of the same preset (name and sizes), seed and generator version, whose synthetic.json
+    records its digest (`fingerprint.dataset_digest`; older ones may predate a fix made under the same version),
+    is reused as it is; anything else at `root` from an earlier synthetic run (CSVs in the split folders, our map
+    files) is replaced. Same seed -> byte-identical files, for any `workers`.
     """
     root = Path(root)
     spec = preset if isinstance(preset, Preset) else get_preset(preset)
@@ -247,7 +252,7 @@ def generate_dataset(
             GENERATOR_VERSION,
             expected,
         )
-        return info if same else None
+        return info if same and info.digest else None  # no digest: written before 2026-12-21, maybe stale
 
     existing = complete()
     if existing is not None:
@@ -295,6 +300,7 @@ def _write_dataset(root: Path, spec: Preset, seed: int, workers: int, progress: 
         version=GENERATOR_VERSION,
         counts=counts,
         city_ids={city: CITY_STYLES[city].city_id for city in CITIES},
+        digest=dataset_digest(root),
     )
     atomic_write_text(root / INFO_FILE, info.to_json())
     (root / PROGRESS_FILE).unlink(missing_ok=True)
