@@ -48,7 +48,21 @@ def collect(todo: list[Job], runs: Mapping[Path, RunData] | None = None) -> pd.D
         cv = dict(cv_rows.iloc[0]) if not cv_rows.empty else {}
         for rec in ev.drop(columns=cv_cols).to_dict("records"):
             rows.append({"cell": job.cell.name, "seed": job.seed, **rec, **cv})
-    return pd.DataFrame(rows)
+    return _central_cv(pd.DataFrame(rows), {j.cell.name for j in todo if j.cell.central})
+
+
+def _central_cv(results: pd.DataFrame, central: set[str]) -> pd.DataFrame:
+    """Constant velocity for the rows of `central` cells: a `train-central` cell validates on the validation set
+    of the manifest its seed's federated runs use, so its CV is theirs — taken when those runs agree on it."""
+    cv_cols = [c for c in results.columns if c.startswith(CV_PREFIX)]
+    if not central or not cv_cols:
+        return results
+    is_central = results["cell"].isin(central)
+    for seed, federated in results[~is_central].groupby("seed"):
+        values = federated[cv_cols].dropna(how="all").drop_duplicates()
+        if len(values) == 1:
+            results.loc[is_central & (results["seed"] == seed), cv_cols] = values.iloc[0].to_numpy()
+    return results
 
 
 def final_rows(results: pd.DataFrame) -> pd.DataFrame:
@@ -87,8 +101,9 @@ def summary_table(final: pd.DataFrame, reference_of: Callable[[str], str], order
             if f"{CV_PREFIX}{m}" in g:
                 row[f"CV {m}"] = f"{g[f'{CV_PREFIX}{m}'].mean():.3f}"
         if "cv/minADE" in g and "cv/minFDE" in g:
-            beats = (g["minADE"] < g["cv/minADE"]) & (g["minFDE"] < g["cv/minFDE"])
-            row["beats CV"] = f"{int(beats.sum())}/{len(g)}"
+            known = g[g["cv/minADE"].notna() & g["cv/minFDE"].notna()]
+            beats = (known["minADE"] < known["cv/minADE"]) & (known["minFDE"] < known["cv/minFDE"])
+            row["beats CV"] = f"{int(beats.sum())}/{len(known)}" if len(known) else "n/a"
         if cell != reference and not ref.empty:
             a, b = paired_runs(final, cell, reference)
             row["reference"] = reference

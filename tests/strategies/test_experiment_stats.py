@@ -9,6 +9,7 @@ from scipy import stats
 
 from fltp_flower.experiments.paper import PaperRow, paper_rows
 from fltp_flower.experiments.results import (
+    _central_cv,
     contender_table,
     delta_text,
     final_rows,
@@ -133,6 +134,26 @@ def test_central_cells_use_train_central_on_the_federated_manifest() -> None:
     assert cmd[1] == "train-central" and cmd[cmd.index("--manifest") + 1] == "/m.json"
     assert cmd[cmd.index("--client") + 1] == "0" and cmd[cmd.index("--seed") + 1] == "1"
     assert "--client" not in Job(cells["centralized"], 1, __import__("pathlib").Path("x.csv")).command()
+
+
+def test_central_cells_take_constant_velocity_from_their_seeds_federated_runs() -> None:
+    rows = [  # seed 1: both federated runs agree on CV; seed 2: they do not (another validation set); seed 3: none
+        {"cell": "fltp", "seed": 1, "round": 16, "minADE": 2.0, "minFDE": 4.0, "cv/minADE": 4.5, "cv/minFDE": 9.0},
+        {"cell": "random", "seed": 1, "round": 16, "minADE": 2.2, "minFDE": 4.4, "cv/minADE": 4.5, "cv/minFDE": 9.0},
+        {"cell": "fltp", "seed": 2, "round": 16, "minADE": 2.0, "minFDE": 4.0, "cv/minADE": 4.5, "cv/minFDE": 9.0},
+        {"cell": "random", "seed": 2, "round": 16, "minADE": 2.0, "minFDE": 4.0, "cv/minADE": 4.9, "cv/minFDE": 9.9},
+    ] + [{"cell": "central", "seed": seed, "round": 12, "minADE": m, "minFDE": 2 * m}
+         for seed, m in ((1, 5.0), (2, 1.0), (3, 1.0))]
+    rows = [{**r, "MR": 0.5} for r in rows]
+    out = _central_cv(pd.DataFrame(rows), {"central"}).set_index(["cell", "seed"])
+    assert out.loc[("central", 1), "cv/minADE"] == 4.5 and out.loc[("central", 1), "cv/minFDE"] == 9.0
+    assert np.isnan(out.loc[("central", 2), "cv/minADE"]) and np.isnan(out.loc[("central", 3), "cv/minFDE"])
+    assert out.loc[("random", 2), "cv/minADE"] == 4.9  # federated rows untouched
+    table = summary_table(final_rows(out.reset_index()), lambda c: "fltp", ["fltp", "central"]).set_index("cell")
+    assert table.loc["central", "beats CV"] == "0/1"  # seed 1 only (5.0 > 4.5); seeds 2 and 3 have no CV
+    only_unknown = out.reset_index().query("not (cell == 'central' and seed == 1)")
+    table = summary_table(final_rows(only_unknown), lambda c: "fltp", ["fltp", "central"]).set_index("cell")
+    assert table.loc["central", "beats CV"] == "n/a"
 
 
 def test_missing_and_torn_logs_are_not_finished(tmp_path) -> None:
