@@ -8,6 +8,7 @@ from pathlib import Path
 
 import typer
 
+from fltp_flower.config import runs_home
 from fltp_flower.experiments.runner import REPO
 
 experiment_app = typer.Typer(help="The paper's studies: grids of `flwr run` configs, seeds, paired statistics.",
@@ -60,16 +61,20 @@ def run_cmd(study: str, size: str = "small", seeds: str | None = SEEDS_OPTION,
             root: Path = ROOT_OPTION, report: bool = True,
             keep_models: Path | None = typer.Option(None, help="keep each run's final global model (final_model.pt) "
                                                     "under this folder, as <study>/<size>/<cell>/seed<k>-<key>.pt "
-                                                    "(outside the repository: weights are not committed)")) -> None:
+                                                    "(outside the repository: weights are not committed)"),
+            work: Path | None = typer.Option(None, help="where runs in progress keep their folders (checkpoints), so a "
+                                      "stopped study goes on from the last completed round; default "
+                                      "$FLTP_RUNS_HOME/experiments (~/fltp-runs/experiments)")) -> None:
     """Run the study's missing cells x seeds (finished ones, by config hash, are skipped), then its report."""
     from fltp_flower.experiments.results import write_report
     from fltp_flower.experiments.runner import run_study
 
     s = _study(study, size)
-    # `kill PID` (SIGTERM) ends the study like Ctrl-C: the run in progress is lost, its SuperLink stopped
+    # `kill PID` (SIGTERM) ends the study like Ctrl-C: its SuperLink stopped, the run in progress kept in `work`
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     try:
-        run_study(s, size, _seeds(seeds), root, echo=lambda m: typer.echo(m), keep_models=keep_models)
+        run_study(s, size, _seeds(seeds), root, echo=lambda m: typer.echo(m), keep_models=keep_models,
+                  work=work or runs_home() / "experiments")
     except RuntimeError as exc:
         typer.echo(f"[experiment] stopped: {exc}", err=True)
         raise typer.Exit(1) from None

@@ -8,6 +8,7 @@ on a fresh clone with the committed logs. Everything else (weights, recordings) 
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import shutil
@@ -18,6 +19,7 @@ import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from fltp_flower.data.errors import DataError
 from fltp_flower.data.files import atomic_write, atomic_write_text
@@ -43,9 +45,10 @@ class Job:
     seed: int
     log: Path
 
-    def command(self, app: Path = REPO, manifest: Path | None = None, out: Path | None = None) -> list[str]:
+    def command(self, app: Path = REPO, manifest: Path | None = None, out: Path | None = None,
+                extra: dict[str, Any] | None = None) -> list[str]:
         """The plain `flwr run` (or, for a central cell, `fltp train-central`) command of this job; printed,
-        so that it can be run by hand."""
+        so that it can be run by hand. `extra`: run-config entries added for this attempt (output-dir, resume)."""
         if self.cell.central:
             c = self.cell.config
             cmd = [str(Path(sys.executable).parent / "fltp"), "train-central", "--data", str(c["data"]),
@@ -53,7 +56,8 @@ class Job:
                    "--lr", str(c["lr"]), "--seed", str(self.seed), "--val-size", str(c["val-size"]),
                    "--manifest", str(manifest or "<manifest>"), "--out", str(out or "<out>"), "--threads", "2"]
             return cmd + (["--client", str(c["client"])] if "client" in c else [])
-        return simulation_command(app, self.cell.run_config(self.seed), self.cell.clients, ray_cpus(self.cell))
+        return simulation_command(app, {**self.cell.run_config(self.seed), **(extra or {})}, self.cell.clients,
+                                  ray_cpus(self.cell))
 
 
 def ray_cpus(cell: Cell, cores: int | None = None) -> int:
@@ -122,39 +126,101 @@ def same_run_elsewhere(job: Job, root: Path) -> Path | None:
     return None
 
 
+def job_work_dir(work: Path, job: Job, root: Path) -> Path:
+    """Where a federated job's run folder lives while it runs, and after a stop until it is resumed:
+    `work/<study>/<size>/<cell>/seed<k>-<key>/` (the job's log path under `work`, without the suffix)."""
+    return work / job.log.relative_to(root).with_suffix("")
+
+
+def resumable_run(folder: Path, job: Job) -> tuple[Path | None, str]:
+    """The run folder under `folder` that `job` can go on from — the latest with its run config and a readable
+    checkpoint.pt or, finished, a final_model.pt and a complete round log — or None; and what was found."""
+    from fltp_flower.serverapp.run import load_checkpoint
+
+    runs = sorted(p for p in folder.glob("*") if (p / "config.json").is_file()) if folder.is_dir() else []
+    if not runs:
+        return None, "no earlier attempt"
+    last = runs[-1]
+    try:
+        saved = json.loads((last / "config.json").read_text())["run-config"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None, f"{last}: unreadable config.json"
+    if any(saved.get(k) != v for k, v in job.cell.run_config(job.seed).items()):
+        return None, f"{last}: another run config"
+    if (last / "final_model.pt").is_file() and is_finished(last / "rounds.mcap", job.cell.length):
+        return last, f"{last}: finished"
+    try:
+        checkpoint = load_checkpoint(last / "checkpoint.pt")
+    except DataError as exc:
+        return None, f"{last}: {exc}"
+    return last, f"{last}: stopped after round {checkpoint['round']}"
+
+
 def run_job(job: Job, flwr_home: Path, runs: Path, progress: Callable[[str], None], timeout_s: float,
-            base_env: Mapping[str, str] | None = None, keep_model: Path | None = None) -> None:
-    """Run one job under `flwr_home` (its local SuperLink writes run folders into `runs`); copy the round log
-    to `job.log` (and, with `keep_model`, the final global model there) and delete the run folder (weights).
-    RuntimeError naming the job when the run fails."""
-    env = {**flower_env(flwr_home, base_env, own_superlink=False), "FLTP_RUNS_HOME": str(runs)}
+            base_env: Mapping[str, str] | None = None, keep_model: Path | None = None,
+            work_dir: Path | None = None) -> None:
+    """Run one job under `flwr_home` (its local SuperLink's run folders default to `runs`; the job's own go to
+    `work_dir`, default `runs`); copy the round log to `job.log` (and, with `keep_model`, the final global model
+    there) and delete the job's run folders (weights). A run folder of an earlier attempt of this job in
+    `work_dir` (stopped, by a signal or a crash) is resumed after its last completed round — the same result as
+    an uninterrupted run — or, if it finished, taken as it is; one that cannot be resumed is deleted first.
+    RuntimeError naming the job when the run fails (its run folder is kept, to be resumed)."""
+    work_dir = work_dir or runs
+    work_dir.mkdir(parents=True, exist_ok=True)
+    earlier, found = resumable_run(work_dir, job)
+    extra: dict[str, Any] = {"output-dir": str(work_dir)}
+    if earlier is None:
+        if found != "no earlier attempt":
+            progress(f"not resumable ({found}): starting afresh")
+        for folder in work_dir.glob("*"):
+            shutil.rmtree(folder, ignore_errors=True)
+    else:
+        progress(f"going on from {found}")
+        extra["resume"] = str(earlier)
     rounds = int(job.cell.config["num-server-rounds"])
-    before = set(runs.glob("*")) if runs.exists() else set()
+    if earlier is None or not (earlier / "final_model.pt").is_file():
+        _run_flwr(job, flwr_home, runs, progress, timeout_s, base_env, work_dir, extra)
+    folders = [earlier] if earlier is not None else sorted(work_dir.glob("*"))
+    run_folder = folders[-1] if folders else None
+    log = run_folder / "rounds.mcap" if run_folder else None
+    if log is None or not is_finished(log, rounds) or not (run_folder / "final_model.pt").exists():
+        raise RuntimeError(f"{job.cell.name} seed {job.seed}: the run did not finish (run folder "
+                           f"{run_folder or 'none'}, kept to be resumed)")
+    copy_atomic(log, job.log)
+    if keep_model is not None:
+        copy_atomic(run_folder / "final_model.pt", keep_model)
+    shutil.rmtree(work_dir, ignore_errors=True)
+
+
+def _run_flwr(job: Job, flwr_home: Path, runs: Path, progress: Callable[[str], None], timeout_s: float,
+              base_env: Mapping[str, str] | None, work_dir: Path, extra: dict[str, Any]) -> None:
+    """`flwr run` of `job` with `extra` run-config entries; progress from its streamed output; waits for the
+    run's final model (`flwr run --stream` may return before the ServerApp has written it). RuntimeError with
+    the output's tail when `flwr run` fails."""
+    env = {**flower_env(flwr_home, base_env, own_superlink=False), "FLTP_RUNS_HOME": str(runs)}
     started = time.monotonic()
     tail: list[str] = []
-    proc = subprocess.Popen(job.command(), env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(job.command(extra=extra), env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
     assert proc.stdout is not None
     for line in proc.stdout:
         tail = (tail + [line.rstrip()])[-30:]
         hit = _ROUND.search(line)
         if hit:
             progress(f"round {hit.group(1)}/{hit.group(2)} ({time.monotonic() - started:.0f} s)")
-    proc.wait()
-    new = sorted(set(runs.glob("*")) - before) if runs.exists() else []
-    # `flwr run --stream` may return before the ServerApp has written its last outputs: wait for them (not
-    # after a failed `flwr run`, and not for ever: a run whose SuperLink was ended writes nothing more)
-    deadline = time.monotonic() + FINAL_OUTPUT_WAIT_S
-    while (proc.returncode == 0 and new and not (new[-1] / "final_model.pt").exists()
-           and time.monotonic() < deadline):
+    try:
+        proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+    if proc.returncode != 0:
+        raise RuntimeError(f"{job.cell.name} seed {job.seed}: flwr run failed (exit {proc.returncode}; run folder "
+                           f"kept in {work_dir}); last output:\n" + "\n".join(tail))
+    deadline = time.monotonic() + FINAL_OUTPUT_WAIT_S  # not for ever: a run whose SuperLink ended writes nothing
+    while time.monotonic() < deadline and not list(work_dir.glob("*/final_model.pt")):
         time.sleep(1.0)
-    log = new[-1] / "rounds.mcap" if new else None
-    if proc.returncode != 0 or log is None or not is_finished(log, rounds):
-        raise RuntimeError(f"{job.cell.name} seed {job.seed}: the run failed (exit {proc.returncode}, run folder "
-                           f"{new[-1] if new else 'none'}); last output:\n" + "\n".join(tail))
-    copy_atomic(log, job.log)
-    if keep_model is not None:
-        copy_atomic(new[-1] / "final_model.pt", keep_model)
-    shutil.rmtree(new[-1], ignore_errors=True)
+    if not list(work_dir.glob("*/final_model.pt")):
+        raise RuntimeError(f"{job.cell.name} seed {job.seed}: no final model in {work_dir}; last output:\n"
+                           + "\n".join(tail))
 
 
 def copy_atomic(src: Path, dst: Path) -> None:
@@ -190,11 +256,14 @@ def run_central_job(job: Job, progress: Callable[[str], None], base_env: Mapping
 def run_study(study: Study, size: str, seeds: list[int] | None, root: Path,
               echo: Callable[[str], None] = print, timeout_s: float = 6 * 3600,
               flwr_home: Path | None = None, runs: Path | None = None,
-              base_env: Mapping[str, str] | None = None, keep_models: Path | None = None) -> list[Job]:
+              base_env: Mapping[str, str] | None = None, keep_models: Path | None = None,
+              work: Path | None = None) -> list[Job]:
     """Run the jobs whose logs are missing (or torn); returns every job of the study. Without `flwr_home`
     the study gets a Flower home of its own, and the local SuperLink it starts (on free ports) is stopped at the
     end (by PID); with one (and its SuperLink's `runs` folder) that SuperLink is used and left running. With
-    `keep_models`, each federated run's final global model is kept as `kept_model_path(...)` under it."""
+    `keep_models`, each federated run's final global model is kept as `kept_model_path(...)` under it. With
+    `work`, a federated run keeps its folder under it while it runs (`job_work_dir`), so that a study stopped
+    mid-run goes on from the run's last completed round next time (without: a scratch folder, lost at the end)."""
     todo = jobs(study, size, seeds, root)
     left = [j for j in todo if not is_finished(j.log, j.cell.length)]
     echo(f"[experiment] {study.name} ({size}): {len(todo)} runs, {len(todo) - len(left)} already done")
@@ -211,6 +280,7 @@ def run_study(study: Study, size: str, seeds: list[int] | None, root: Path,
     scratch = Path(tempfile.mkdtemp(prefix="fltp-exp-")) if own else None
     home = scratch / "flwr-home" if scratch else flwr_home
     runs_dir = scratch / "runs" if scratch else (runs or Path(tempfile.mkdtemp(prefix="fltp-exp-runs-")))
+    work = work or (scratch / "work" if scratch else Path(tempfile.mkdtemp(prefix="fltp-exp-work-")))
     durations: list[float] = []
     ports: dict[str, str] | None = None
     try:
@@ -227,7 +297,7 @@ def run_study(study: Study, size: str, seeds: list[int] | None, root: Path,
                     ports = own_local_superlink_env()  # kept for every run: beside `make run` or another study
                 keep = None if keep_models is None else kept_model_path(keep_models, job, root)
                 env = base_env if ports is None else {**(os.environ if base_env is None else base_env), **ports}
-                run_job(job, home, runs_dir, say, timeout_s, env, keep)
+                run_job(job, home, runs_dir, say, timeout_s, env, keep, job_work_dir(work, job, root))
             durations.append(time.monotonic() - started)
             echo(f"[experiment] done in {durations[-1]:.0f} s -> {job.log}")
     finally:

@@ -1,0 +1,60 @@
+"""A study stopped mid-run (SIGTERM to `fltp experiment run` once its first run has checkpointed round 1) goes on
+from that round the next time: the run is resumed, not restarted, and its log ends like an uninterrupted one."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from fltp_flower.experiments.runner import is_finished, job_work_dir, jobs, run_study
+from fltp_flower.experiments.studies import get_study
+from fltp_flower.recording.mcap_log import read_log, read_metadata
+
+pytestmark = pytest.mark.slow
+FLTP = Path(sys.executable).parent / "fltp"
+
+
+def _checkpoint_round(work_dir: Path) -> int:
+    """The round of the checkpoint under `work_dir` (-1 while there is none or it is being written)."""
+    for path in work_dir.glob("*/checkpoint.pt"):
+        try:
+            return int(torch.load(path, weights_only=False)["round"])
+        except (OSError, EOFError, RuntimeError, KeyError):
+            return -1
+    return -1
+
+
+def test_a_stopped_study_goes_on_from_the_last_completed_round(flower, tmp_path) -> None:
+    study = get_study("smoke")
+    root, work = tmp_path / "experiments", tmp_path / "work"
+    first = jobs(study, "smoke", None, root)[0]
+    first_work = job_work_dir(work, first, root)
+    cmd = [str(FLTP), "experiment", "run", "smoke", "--size", "smoke", "--root", str(root), "--work", str(work),
+           "--no-report"]
+    proc = subprocess.Popen(cmd, env=flower.env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 600
+        while _checkpoint_round(first_work) < 1 and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGTERM)  # as `kill PID` or the end of a session would
+        proc.wait(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert not first.log.exists() and _checkpoint_round(first_work) == 1  # stopped in its second (last) round
+
+    said: list[str] = []
+    todo = run_study(study, "smoke", None, root, echo=said.append, flwr_home=flower.flwr_home,
+                     runs=flower.runs_home, base_env=flower.env, work=work)
+    assert all(is_finished(j.log, j.cell.length) for j in todo)
+    assert any("going on from" in line and "stopped after round 1" in line for line in said), said
+    assert read_metadata(first.log)["resumed-after-round"] == "1"
+    log = read_log(first.log)
+    assert [m["round"] for m in log["/fl/round/selection"]] == [1, 2]  # round 1 kept once, round 2 run once
+    assert not first_work.exists()  # weights gone once the log is kept
