@@ -4,7 +4,9 @@
 #   scripts/study_clone.sh start CLONE [STUDY ...]   clone (or update) CLONE from this checkout's HEAD and run the
 #                                                    studies there one after the other in the background
 #   scripts/study_clone.sh sync CLONE                copy CLONE's finished cell logs that are not here yet, commit
-#   scripts/study_clone.sh stop CLONE                end the background loop (its study stops its SuperLink)
+#   scripts/study_clone.sh stop CLONE                end the background loop (its study stops its SuperLink; the
+#                                                    run in progress goes on from its last round at the next
+#                                                    start if the code is the same, else it starts afresh)
 #
 # Why a clone: `flwr run` bundles the app folder, and commits or edits here must not change the code of a run
 # in progress. Logs: experiments/<study>/<size>/<cell>/seed<k>-<key>.{mcap,csv}; a log appears only once its

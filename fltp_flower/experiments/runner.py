@@ -3,24 +3,30 @@
 Each finished run's round log is kept as `<root>/<study>/<size>/<cell>/seed<k>-<key>.mcap` (MCAP only, no
 weights; `key` hashes the full run config), written atomically when the run has ended with its last
 evaluation. A cell whose log is there is skipped, so a study resumes where it stopped — on this machine or
-on a fresh clone with the committed logs. Everything else (weights, recordings) stays in a scratch folder.
+on a fresh clone with the committed logs. A run in progress keeps its run folder (checkpoint after every round)
+in a work folder until its log is kept, so that a study stopped mid-run resumes that run after its last completed
+round (`run_job`); the folder, weights and recording included, is then deleted.
 """
 
 from __future__ import annotations
 
-import json
+import fcntl
+import hashlib
 import os
 import re
 import shutil
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
+from functools import cache
 from pathlib import Path
 from typing import Any
 
+from fltp_flower.config import RunConfig
 from fltp_flower.data.errors import DataError
 from fltp_flower.data.files import atomic_write, atomic_write_text
 from fltp_flower.experiments.studies import Cell, Study
@@ -132,64 +138,99 @@ def job_work_dir(work: Path, job: Job, root: Path) -> Path:
     return work / job.log.relative_to(root).with_suffix("")
 
 
-def resumable_run(folder: Path, job: Job) -> tuple[Path | None, str]:
-    """The run folder under `folder` that `job` can go on from — the latest with its run config and a readable
-    checkpoint.pt or, finished, a final_model.pt and a complete round log — or None; and what was found."""
+CODE_FILE = "code.sha1"  # in a job's work folder: the code its run folder was started with
+
+
+@cache
+def code_digest() -> str:
+    """sha1 of this checkout's package sources and pyproject.toml: a run is resumed only by the code it began with."""
+    digest = hashlib.sha1()
+    for path in sorted([*(REPO / "fltp_flower").rglob("*.py"), REPO / "pyproject.toml"]):
+        digest.update(path.relative_to(REPO).as_posix().encode() + b"\0" + path.read_bytes())
+    return digest.hexdigest()
+
+
+def full_run_config(job: Job, extra: Mapping[str, Any]) -> dict[str, Any]:
+    """The run config the ServerApp sees: the app's defaults (RunConfig) under the job's keys and `extra`."""
+    defaults = {f.name.replace("_", "-"): f.default for f in fields(RunConfig)}
+    return {**defaults, **job.cell.run_config(job.seed), **extra}
+
+
+def resumable_run(folder: Path, job: Job, extra: Mapping[str, Any]) -> tuple[str, Path | None, str]:
+    """What an earlier attempt left in `folder` (its latest run folder): ("finished", run, why) — a final model and
+    a complete round log; ("resume", run, why) — a readable checkpoint the ServerApp will accept (same code, same
+    run config by its own rule); ("none", None, why) — nothing there; ("discard", None, why) — anything else."""
+    from fltp_flower.serverapp.app import resume_problem
     from fltp_flower.serverapp.run import load_checkpoint
 
     runs = sorted(p for p in folder.glob("*") if (p / "config.json").is_file()) if folder.is_dir() else []
     if not runs:
-        return None, "no earlier attempt"
+        return "none", None, "no earlier attempt"
     last = runs[-1]
-    try:
-        saved = json.loads((last / "config.json").read_text())["run-config"]
-    except (OSError, ValueError, KeyError, TypeError):
-        return None, f"{last}: unreadable config.json"
-    if any(saved.get(k) != v for k, v in job.cell.run_config(job.seed).items()):
-        return None, f"{last}: another run config"
-    if (last / "final_model.pt").is_file() and is_finished(last / "rounds.mcap", job.cell.length):
-        return last, f"{last}: finished"
+    code = (folder / CODE_FILE).read_text().strip() if (folder / CODE_FILE).is_file() else ""
+    if code != code_digest():
+        return "discard", None, f"{last}: begun with other code"
+    problem = resume_problem(last, full_run_config(job, {**extra, "resume": str(last)}))
+    if problem:
+        return "discard", None, f"{last}: {problem}"
+    if (last / "final_model.pt").is_file():
+        if complete_log(last / "rounds.mcap", job.cell.length):
+            return "finished", last, f"{last}: finished"
+        return "discard", None, f"{last}: a final model beside an incomplete round log"
     try:
         checkpoint = load_checkpoint(last / "checkpoint.pt")
     except DataError as exc:
-        return None, f"{last}: {exc}"
-    return last, f"{last}: stopped after round {checkpoint['round']}"
+        return "discard", None, f"{last}: {exc}"
+    return "resume", last, f"{last}: stopped after round {checkpoint['round']}"
+
+
+def complete_log(log: Path, rounds: int) -> bool:
+    """A finished round log (`read_finished_log`) whose selections are rounds 1..`rounds`, each once."""
+    topics = read_finished_log(log, rounds) if log.is_file() else None
+    return topics is not None and [int(m.get("round", -1)) for m in topics.get("/fl/round/selection", [])] == list(
+        range(1, rounds + 1))
 
 
 def run_job(job: Job, flwr_home: Path, runs: Path, progress: Callable[[str], None], timeout_s: float,
-            base_env: Mapping[str, str] | None = None, keep_model: Path | None = None,
-            work_dir: Path | None = None) -> None:
-    """Run one job under `flwr_home` (its local SuperLink's run folders default to `runs`; the job's own go to
-    `work_dir`, default `runs`); copy the round log to `job.log` (and, with `keep_model`, the final global model
-    there) and delete the job's run folders (weights). A run folder of an earlier attempt of this job in
-    `work_dir` (stopped, by a signal or a crash) is resumed after its last completed round — the same result as
-    an uninterrupted run — or, if it finished, taken as it is; one that cannot be resumed is deleted first.
-    RuntimeError naming the job when the run fails (its run folder is kept, to be resumed)."""
-    work_dir = work_dir or runs
+            base_env: Mapping[str, str] | None, keep_model: Path | None, work_dir: Path) -> None:
+    """Run one job under `flwr_home` (its local SuperLink's folder `runs`); the job's run folder goes to
+    `work_dir`. Copy the round log to `job.log` (and, with `keep_model`, the final global model there), then
+    delete `work_dir` (weights). What an earlier attempt left in `work_dir` (`resumable_run`) is resumed after its
+    last completed round (same code and config: the result of an uninterrupted run), taken as it is when it
+    finished, or deleted. One process at a time per job (a lock beside `work_dir`). RuntimeError naming the job
+    when the run fails (its run folder is kept, to be resumed)."""
     work_dir.mkdir(parents=True, exist_ok=True)
-    earlier, found = resumable_run(work_dir, job)
-    extra: dict[str, Any] = {"output-dir": str(work_dir)}
-    if earlier is None:
-        if found != "no earlier attempt":
-            progress(f"not resumable ({found}): starting afresh")
-        for folder in work_dir.glob("*"):
-            shutil.rmtree(folder, ignore_errors=True)
-    else:
-        progress(f"going on from {found}")
-        extra["resume"] = str(earlier)
-    rounds = int(job.cell.config["num-server-rounds"])
-    if earlier is None or not (earlier / "final_model.pt").is_file():
-        _run_flwr(job, flwr_home, runs, progress, timeout_s, base_env, work_dir, extra)
-    folders = [earlier] if earlier is not None else sorted(work_dir.glob("*"))
-    run_folder = folders[-1] if folders else None
-    log = run_folder / "rounds.mcap" if run_folder else None
-    if log is None or not is_finished(log, rounds) or not (run_folder / "final_model.pt").exists():
-        raise RuntimeError(f"{job.cell.name} seed {job.seed}: the run did not finish (run folder "
-                           f"{run_folder or 'none'}, kept to be resumed)")
-    copy_atomic(log, job.log)
-    if keep_model is not None:
-        copy_atomic(run_folder / "final_model.pt", keep_model)
-    shutil.rmtree(work_dir, ignore_errors=True)
+    lock = work_dir.with_name(work_dir.name + ".lock").open("a+b")
+    try:
+        try:
+            fcntl.flock(lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            raise RuntimeError(f"{job.cell.name} seed {job.seed}: another process runs it ({work_dir})") from None
+        extra: dict[str, Any] = {"output-dir": str(work_dir)}
+        state, earlier, found = resumable_run(work_dir, job, extra)
+        if state in ("none", "discard"):
+            if state == "discard":
+                progress(f"not resumable ({found}): starting afresh")
+            for folder in work_dir.glob("*"):
+                shutil.rmtree(folder, ignore_errors=True) if folder.is_dir() else folder.unlink()
+            (work_dir / CODE_FILE).write_text(code_digest() + "\n")
+        else:
+            progress(f"going on from {found}")
+        if state == "resume":
+            extra["resume"] = str(earlier)
+        if state != "finished":
+            _run_flwr(job, flwr_home, runs, progress, timeout_s, base_env, work_dir, extra)
+        run_folder = earlier or max((p for p in work_dir.glob("*") if p.is_dir()), default=None)
+        log = run_folder / "rounds.mcap" if run_folder else None
+        if log is None or not complete_log(log, job.cell.length) or not (run_folder / "final_model.pt").exists():
+            raise RuntimeError(f"{job.cell.name} seed {job.seed}: the run did not finish (run folder "
+                               f"{run_folder or 'none'}, kept to be resumed)")
+        copy_atomic(log, job.log)
+        if keep_model is not None:
+            copy_atomic(run_folder / "final_model.pt", keep_model)
+        shutil.rmtree(work_dir, ignore_errors=True)
+    finally:
+        lock.close()
 
 
 def _run_flwr(job: Job, flwr_home: Path, runs: Path, progress: Callable[[str], None], timeout_s: float,
@@ -200,18 +241,26 @@ def _run_flwr(job: Job, flwr_home: Path, runs: Path, progress: Callable[[str], N
     env = {**flower_env(flwr_home, base_env, own_superlink=False), "FLTP_RUNS_HOME": str(runs)}
     started = time.monotonic()
     tail: list[str] = []
-    proc = subprocess.Popen(job.command(extra=extra), env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True)
+    command = job.command(extra=extra)
+    progress("running: " + " ".join(_quote(a) for a in command))
+    proc = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    # past `timeout_s`, end the run's processes (its SuperLink among them): the output ends and so does the wait
+    watchdog = threading.Timer(timeout_s, stop_processes_with_home, args=(flwr_home,))
+    watchdog.daemon = True
+    watchdog.start()
     assert proc.stdout is not None
-    for line in proc.stdout:
-        tail = (tail + [line.rstrip()])[-30:]
-        hit = _ROUND.search(line)
-        if hit:
-            progress(f"round {hit.group(1)}/{hit.group(2)} ({time.monotonic() - started:.0f} s)")
     try:
-        proc.wait(timeout=timeout_s)
-    except subprocess.TimeoutExpired:
-        proc.kill()
+        for line in proc.stdout:
+            tail = (tail + [line.rstrip()])[-30:]
+            hit = _ROUND.search(line)
+            if hit:
+                progress(f"round {hit.group(1)}/{hit.group(2)} ({time.monotonic() - started:.0f} s)")
+        proc.wait()
+    finally:
+        watchdog.cancel()
+    if time.monotonic() - started >= timeout_s:
+        raise RuntimeError(f"{job.cell.name} seed {job.seed}: stopped after {timeout_s:.0f} s (run folder kept in "
+                           f"{work_dir})")
     if proc.returncode != 0:
         raise RuntimeError(f"{job.cell.name} seed {job.seed}: flwr run failed (exit {proc.returncode}; run folder "
                            f"kept in {work_dir}); last output:\n" + "\n".join(tail))
@@ -280,7 +329,8 @@ def run_study(study: Study, size: str, seeds: list[int] | None, root: Path,
     scratch = Path(tempfile.mkdtemp(prefix="fltp-exp-")) if own else None
     home = scratch / "flwr-home" if scratch else flwr_home
     runs_dir = scratch / "runs" if scratch else (runs or Path(tempfile.mkdtemp(prefix="fltp-exp-runs-")))
-    work = work or (scratch / "work" if scratch else Path(tempfile.mkdtemp(prefix="fltp-exp-work-")))
+    temporary_work = None if work or scratch else Path(tempfile.mkdtemp(prefix="fltp-exp-work-"))
+    work = work or temporary_work or scratch / "work"  # type: ignore[operator]
     durations: list[float] = []
     ports: dict[str, str] | None = None
     try:
@@ -304,6 +354,8 @@ def run_study(study: Study, size: str, seeds: list[int] | None, root: Path,
         if own:
             stop_processes_with_home(home)
             shutil.rmtree(scratch, ignore_errors=True)
+        if temporary_work is not None:
+            shutil.rmtree(temporary_work, ignore_errors=True)
     return todo
 
 

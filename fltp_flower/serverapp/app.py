@@ -57,7 +57,7 @@ def wait_for_clients(grid: Grid, cfg: RunConfig, poll_s: float = 1.0) -> int:
     return expected
 
 
-def _resume_problem(out: Path, run_config: dict) -> str | None:
+def resume_problem(out: Path, run_config: dict) -> str | None:
     """Why `out` cannot be resumed with `run_config` (None when it can)."""
     if not (out / "checkpoint.pt").exists() or not (out / "config.json").exists():
         return "it has no checkpoint.pt/config.json (not a run folder, or no round finished)"
@@ -70,7 +70,7 @@ def _resume_problem(out: Path, run_config: dict) -> str | None:
 def resume_checkpoint(out: Path, run_config: dict) -> tuple[dict | None, str | None]:
     """The checkpoint to resume `out` from, or None and why not (checked before any round starts: a config
     that differs, a missing, torn or corrupt checkpoint.pt)."""
-    problem = _resume_problem(out, run_config)
+    problem = resume_problem(out, run_config)
     if problem:
         return None, problem
     try:
@@ -84,11 +84,12 @@ def _open_log(out: Path, cfg: RunConfig, run_id: int, resumed_round: int) -> Rou
     path = out / "rounds.mcap"
     if resumed_round < 0:
         return RoundLog(path, metadata=meta)
-    previous = out / f"rounds.before-resume-{run_id}.mcap"
-    os.replace(path, previous)
-    log = RoundLog(path, metadata={**meta, "resumed-after-round": resumed_round})
-    copy_rounds(previous, log, resumed_round)
-    previous.unlink()
+    # the log so far stays at `path` until the new one holds (flushed) what it keeps: a kill in between loses nothing
+    fresh = out / f"rounds.resuming-{run_id}.mcap"
+    log = RoundLog(fresh, metadata={**meta, "resumed-after-round": resumed_round})
+    copy_rounds(path, log, resumed_round)
+    os.replace(fresh, path)  # the open file follows the rename
+    log.path = path
     return log
 
 

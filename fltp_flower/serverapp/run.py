@@ -116,6 +116,7 @@ def save_round(server_round: int, arrays: ArrayRecord, strategy: Any, state: Run
             save_atomic({"model": model.state_dict(), "model_name": cfg.model, "round": server_round},
                         out / "best_model.pt")
         eval_s = time.perf_counter() - start  # central evaluation, recording, best checkpoint
+    round_log.flush()  # the round's records reach the disk before its checkpoint does: a resume never lacks them
     start = time.perf_counter()
     save_atomic({"round": server_round, "arrays": arrays.to_torch_state_dict(), "strategy": strategy.state_dict(),
                  "best_minFDE": state.best_minfde}, out / "checkpoint.pt")

@@ -32,7 +32,7 @@ def test_smoke_study_runs_skips_finished_cells_and_rebuilds_its_report(flower, t
     assert len(state) > 50 and all(torch.is_tensor(v) for v in state.values())
     assert any("flwr run" in line and "strategy=\"fltp-dr\"" in line for line in said)  # the reproducible command
     assert any("round 2/2" in line for line in said)
-    assert not list(flower.runs_home.glob("*/final_model.pt"))  # weights are not kept
+    assert not list(flower.runs_home.rglob("final_model.pt")) and not list(tmp_path.rglob("final_model.pt"))  # weights are not kept
     report = write_report(study, "smoke", None, root)
     results = pd.read_csv(report.parent / "results.csv")
     assert set(results["cell"]) == {"random", "fltp-dr", "centralized"}

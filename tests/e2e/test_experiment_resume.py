@@ -42,6 +42,7 @@ def test_a_stopped_study_goes_on_from_the_last_completed_round(flower, tmp_path)
         deadline = time.monotonic() + 600
         while _checkpoint_round(first_work) < 1 and time.monotonic() < deadline and proc.poll() is None:
             time.sleep(0.05)
+        assert proc.poll() is None, "the study ended before its first run checkpointed round 1"
         proc.send_signal(signal.SIGTERM)  # as `kill PID` or the end of a session would
         proc.wait(timeout=120)
     finally:
@@ -58,3 +59,16 @@ def test_a_stopped_study_goes_on_from_the_last_completed_round(flower, tmp_path)
     log = read_log(first.log)
     assert [m["round"] for m in log["/fl/round/selection"]] == [1, 2]  # round 1 kept once, round 2 run once
     assert not first_work.exists()  # weights gone once the log is kept
+
+    # an attempt left by other code is not resumed: its folder is deleted and the run starts afresh
+    second = todo[1]
+    leftover = job_work_dir(work, second, root) / "20000101-000000-fltp-dr-1"
+    leftover.mkdir(parents=True)
+    (leftover / "config.json").write_text('{"run-config": {}}')
+    (leftover.parent / "code.sha1").write_text("not this code\n")
+    second.log.unlink()
+    said.clear()
+    run_study(study, "smoke", None, root, echo=said.append, flwr_home=flower.flwr_home, runs=flower.runs_home,
+              base_env=flower.env, work=work)
+    assert any("not resumable" in line and "begun with other code" in line for line in said), said
+    assert is_finished(second.log, second.cell.length) and "resumed-after-round" not in read_metadata(second.log)
