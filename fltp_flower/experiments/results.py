@@ -113,6 +113,41 @@ def summary_table(final: pd.DataFrame, reference_of: Callable[[str], str], order
     return pd.DataFrame(out)
 
 
+STRATA = ("E", "M", "H")
+
+
+def stratum_table(final: pd.DataFrame, order: list[str]) -> pd.DataFrame:
+    """Per cell: seeds and, per validation stratum, the mean over seeds of the final minADE / minFDE; a last row
+    for constant velocity on the same scenes (mean over the seeds of the cells shown)."""
+    out = []
+    for cell in order:
+        g = final[final["cell"] == cell]
+        if g.empty:
+            continue
+        row: dict[str, object] = {"cell": cell, "seeds": len(g)}
+        for s in STRATA:
+            if f"minADE/{s}" in g and f"minFDE/{s}" in g:
+                row[s] = f"{g[f'minADE/{s}'].mean():.2f} / {g[f'minFDE/{s}'].mean():.2f}"
+        out.append(row)
+    cv_cols = [f"cv/{m}/{s}" for s in STRATA for m in ("minADE", "minFDE")]
+    if out and all(c in final for c in cv_cols):
+        cv = final[final["cell"].isin(order)].groupby("seed")[cv_cols].first()  # one validation set per seed
+        out.append({"cell": "constant velocity", "seeds": len(cv),
+                    **{s: f"{cv[f'cv/minADE/{s}'].mean():.2f} / {cv[f'cv/minFDE/{s}'].mean():.2f}" for s in STRATA}})
+    return pd.DataFrame(out)
+
+
+def _stratum_section(study: Study, final: pd.DataFrame, order: list[str]) -> list[str]:
+    if not study.by_stratum:
+        return []
+    table = stratum_table(final, order)
+    if table.empty:
+        return []
+    intro = ("Per validation stratum (Easy / Moderate / Hard thirds of the validation set): final minADE / minFDE "
+             "(m), mean over seeds.")
+    return [intro, "", _markdown(table), ""]
+
+
 def paired_runs(final: pd.DataFrame, cell: str, other: str) -> tuple[pd.DataFrame, pd.DataFrame]:
     """The final rows of `cell` and of `other` (indexed by seed) on the seeds both have, in seed order."""
     mine, theirs = (final[final["cell"] == c].set_index("seed") for c in (cell, other))
@@ -256,7 +291,8 @@ def write_report(study: Study, size: str, seeds: list[int] | None, root: Path) -
          f"difference to the reference cell (`{study.reference}` of the same group; same seed: same partition "
          "and initial model) with a 95 % paired-t interval, `*` where it excludes 0. CV = constant velocity on "
          "the same validation scenes."), "",
-        _markdown(table), "", *_contender_section(study, final, order), *_paper_section(study, size, final, order),
+        _markdown(table), "", *_stratum_section(study, final, order), *_contender_section(study, final, order),
+        *_paper_section(study, size, final, order),
         "Figures: " + ", ".join(f"[{f}]({f})" for f in figures), "",
         f"Rebuilt by `fltp experiment report {study.name} --size {size}` from the round logs in this folder.", "",
     ])

@@ -78,6 +78,7 @@ class Study:
     sizes: tuple[str, ...] = SIZES
     seeds: dict[str, tuple[int, ...]] = field(default_factory=lambda: {"small": (1, 2), "paper": (1, 2, 3)})
     contender: str = ""
+    by_stratum: bool = False  # the report also tabulates each cell's final metrics per validation stratum E / M / H
 
     def reference_of(self, cell: str, names: list[str]) -> str:
         """The cell `cell` is compared with (see the class docstring)."""
@@ -177,7 +178,7 @@ STUDIES: dict[str, Study] = {s.name: s for s in (
     Study("f1", "selection ratio f1 (Panel B)", _f1, "f1-0.1"),
     Study("nu", "balance ν of FLTP-DR (Panel C)", _nu, "nu-0"),
     Study("complexity-grid", "training complexity E / M / H / mixed, validated per stratum (paper Fig. "
-          "'complexity analysis')", _complexity_grid, "train-mixed"),
+          "'complexity analysis')", _complexity_grid, "train-mixed", by_stratum=True),
     Study("beyond", "Power-of-Choice, Oort, FLTP-DR-prob with and without Hájek weighting, FLTP-DR with "
           "reused losses, against Random and FLTP-DR", _beyond, "random", contender="fltp-dr"),
     Study("smoke", "two federated cells of two rounds and a one-epoch centralized cell on synthetic:tiny (the "

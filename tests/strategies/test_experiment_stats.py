@@ -15,6 +15,7 @@ from fltp_flower.experiments.results import (
     final_rows,
     paired_interval,
     paper_table,
+    stratum_table,
     summary_table,
 )
 from fltp_flower.experiments.runner import is_finished, jobs
@@ -154,6 +155,21 @@ def test_central_cells_take_constant_velocity_from_their_seeds_federated_runs() 
     only_unknown = out.reset_index().query("not (cell == 'central' and seed == 1)")
     table = summary_table(final_rows(only_unknown), lambda c: "fltp", ["fltp", "central"]).set_index("cell")
     assert table.loc["central", "beats CV"] == "n/a"
+
+
+def test_stratum_table_gives_each_cells_mean_per_validation_stratum_beside_constant_velocity() -> None:
+    rows = []
+    for seed in (1, 2):
+        for cell, base in (("train-E", 5.0), ("train-H", 3.0)):
+            row = {"cell": cell, "seed": seed, "round": 16}
+            for i, s in enumerate("EMH"):
+                row |= {f"minADE/{s}": base + i + seed / 10, f"minFDE/{s}": 2 * (base + i) + seed / 10,
+                        f"cv/minADE/{s}": 4.0 + seed, f"cv/minFDE/{s}": 8.0 + seed}
+            rows.append(row)
+    table = stratum_table(pd.DataFrame(rows), ["train-E", "train-H", "absent"]).set_index("cell")
+    assert list(table.index) == ["train-E", "train-H", "constant velocity"]
+    assert table.loc["train-E", "E"] == "5.15 / 10.15" and table.loc["train-H", "H"] == "5.15 / 10.15"
+    assert table.loc["constant velocity", "M"] == "5.50 / 9.50" and table.loc["constant velocity", "seeds"] == 2
 
 
 def test_missing_and_torn_logs_are_not_finished(tmp_path) -> None:
