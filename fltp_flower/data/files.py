@@ -11,8 +11,9 @@ from typing import IO
 
 
 @contextmanager
-def file_lock(path: Path) -> Iterator[None]:
-    """Hold an exclusive advisory lock on `path` for the body (POSIX flock; no locking where fcntl is missing)."""
+def file_lock(path: Path, blocking: bool = True) -> Iterator[None]:
+    """Hold an exclusive advisory lock on `path` for the body (POSIX flock; no locking where fcntl is missing).
+    With `blocking=False`, BlockingIOError at once when another process holds it."""
     try:
         import fcntl
     except ImportError:  # pragma: no cover - Windows
@@ -20,7 +21,7 @@ def file_lock(path: Path) -> Iterator[None]:
         return
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("a+b") as handle:
-        fcntl.flock(handle.fileno(), fcntl.LOCK_EX)
+        fcntl.flock(handle.fileno(), fcntl.LOCK_EX | (0 if blocking else fcntl.LOCK_NB))
         try:
             yield
         finally:

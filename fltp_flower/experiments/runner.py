@@ -10,7 +10,6 @@ round (`run_job`); the folder, weights and recording included, is then deleted.
 
 from __future__ import annotations
 
-import fcntl
 import hashlib
 import os
 import re
@@ -21,6 +20,7 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable, Mapping
+from contextlib import ExitStack
 from dataclasses import dataclass, fields
 from functools import cache
 from pathlib import Path
@@ -28,7 +28,7 @@ from typing import Any
 
 from fltp_flower.config import RunConfig
 from fltp_flower.data.errors import DataError
-from fltp_flower.data.files import atomic_write, atomic_write_text
+from fltp_flower.data.files import atomic_write, atomic_write_text, file_lock
 from fltp_flower.experiments.studies import Cell, Study
 from fltp_flower.flower_processes import (
     flower_env,
@@ -200,37 +200,40 @@ def run_job(job: Job, flwr_home: Path, runs: Path, progress: Callable[[str], Non
     finished, or deleted. One process at a time per job (a lock beside `work_dir`). RuntimeError naming the job
     when the run fails (its run folder is kept, to be resumed)."""
     work_dir.mkdir(parents=True, exist_ok=True)
-    lock = work_dir.with_name(work_dir.name + ".lock").open("a+b")
+    lock = ExitStack()
     try:
-        try:
-            fcntl.flock(lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            raise RuntimeError(f"{job.cell.name} seed {job.seed}: another process runs it ({work_dir})") from None
-        extra: dict[str, Any] = {"output-dir": str(work_dir)}
-        state, earlier, found = resumable_run(work_dir, job, extra)
-        if state in ("none", "discard"):
-            if state == "discard":
-                progress(f"not resumable ({found}): starting afresh")
-            for folder in work_dir.glob("*"):
-                shutil.rmtree(folder, ignore_errors=True) if folder.is_dir() else folder.unlink()
-            (work_dir / CODE_FILE).write_text(code_digest() + "\n")
-        else:
-            progress(f"going on from {found}")
-        if state == "resume":
-            extra["resume"] = str(earlier)
-        if state != "finished":
-            _run_flwr(job, flwr_home, runs, progress, timeout_s, base_env, work_dir, extra)
-        run_folder = earlier or max((p for p in work_dir.glob("*") if p.is_dir()), default=None)
-        log = run_folder / "rounds.mcap" if run_folder else None
-        if log is None or not complete_log(log, job.cell.length) or not (run_folder / "final_model.pt").exists():
-            raise RuntimeError(f"{job.cell.name} seed {job.seed}: the run did not finish (run folder "
-                               f"{run_folder or 'none'}, kept to be resumed)")
-        copy_atomic(log, job.log)
-        if keep_model is not None:
-            copy_atomic(run_folder / "final_model.pt", keep_model)
-        shutil.rmtree(work_dir, ignore_errors=True)
-    finally:
-        lock.close()
+        lock.enter_context(file_lock(work_dir.with_name(work_dir.name + ".lock"), blocking=False))
+    except BlockingIOError:
+        raise RuntimeError(f"{job.cell.name} seed {job.seed}: another process runs it ({work_dir})") from None
+    with lock:
+        _run_job_locked(job, flwr_home, runs, progress, timeout_s, base_env, keep_model, work_dir)
+
+
+def _run_job_locked(job: Job, flwr_home: Path, runs: Path, progress: Callable[[str], None], timeout_s: float,
+                    base_env: Mapping[str, str] | None, keep_model: Path | None, work_dir: Path) -> None:
+    extra: dict[str, Any] = {"output-dir": str(work_dir)}
+    state, earlier, found = resumable_run(work_dir, job, extra)
+    if state in ("none", "discard"):
+        if state == "discard":
+            progress(f"not resumable ({found}): starting afresh")
+        for folder in work_dir.glob("*"):
+            shutil.rmtree(folder, ignore_errors=True) if folder.is_dir() else folder.unlink()
+        (work_dir / CODE_FILE).write_text(code_digest() + "\n")
+    else:
+        progress(f"going on from {found}")
+    if state == "resume":
+        extra["resume"] = str(earlier)
+    if state != "finished":
+        _run_flwr(job, flwr_home, runs, progress, timeout_s, base_env, work_dir, extra)
+    run_folder = earlier or max((p for p in work_dir.glob("*") if p.is_dir()), default=None)
+    log = run_folder / "rounds.mcap" if run_folder else None
+    if log is None or not complete_log(log, job.cell.length) or not (run_folder / "final_model.pt").exists():
+        raise RuntimeError(f"{job.cell.name} seed {job.seed}: the run did not finish (run folder "
+                           f"{run_folder or 'none'}, kept to be resumed)")
+    copy_atomic(log, job.log)
+    if keep_model is not None:
+        copy_atomic(run_folder / "final_model.pt", keep_model)
+    shutil.rmtree(work_dir, ignore_errors=True)
 
 
 def _run_flwr(job: Job, flwr_home: Path, runs: Path, progress: Callable[[str], None], timeout_s: float,
