@@ -71,3 +71,25 @@ def test_file_lock_is_exclusive_across_processes(tmp_path: Path) -> None:
     finally:
         holder.join(30)
     assert waited > 0.5, f"the lock was taken while another process held it (waited {waited:.2f} s)"
+
+
+def _try_lock(path: str, out: multiprocessing.Queue) -> None:
+    try:
+        with file_lock(Path(path), blocking=False):
+            out.put("got")
+    except BlockingIOError:
+        out.put("busy")
+
+
+def test_file_lock_without_blocking_refuses_at_once_while_another_process_holds_it(tmp_path: Path) -> None:
+    lock = tmp_path / "job.lock"
+    out: multiprocessing.Queue = multiprocessing.Queue()
+    with file_lock(lock, blocking=False):
+        other = multiprocessing.Process(target=_try_lock, args=(str(lock), out))
+        other.start()
+        other.join(30)
+        assert out.get(timeout=5) == "busy"
+    other = multiprocessing.Process(target=_try_lock, args=(str(lock), out))
+    other.start()
+    other.join(30)
+    assert out.get(timeout=5) == "got"
