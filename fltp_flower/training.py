@@ -152,10 +152,10 @@ def selection_values(
     loss_total, count = 0.0, 0
     for start in range(0, len(samples), batch_size):
         batch = to_device(family.collate(list(samples[start : start + batch_size])), device)
-        pred = family.predict_target(model, batch)
+        loss, pred = family.loss_and_predict(model, batch)  # one forward pass for both
         sums.update(pred.loc, pred.scale, pred.prob, pred.y, pred.valid)
         n = int(batch["num_graphs"])
-        loss_total += float(family.loss(model, batch)) * n
+        loss_total += float(loss) * n
         count += n
     metrics = sums.compute()
     return {"nll": metrics["NLL"], "au": metrics["AU"], "loss": loss_total / max(count, 1), "num-examples": count}

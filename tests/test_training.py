@@ -122,3 +122,34 @@ def test_hpnet_trains_and_answers_queries_through_the_shared_loop(tiny_corpus) -
     values = selection_values(family, model, train, batch_size=2)
     assert all(torch.isfinite(torch.tensor(float(values[k]))) for k in ("loss", "nll", "au"))
     assert torch.isfinite(torch.tensor(evaluate(family, model, train, batch_size=2)["minADE"]))
+
+
+def _separate_losses(family, model, chunks) -> list[float]:
+    """`family.loss` on each chunk, with its own forward pass."""
+    with torch.no_grad():
+        return [float(family.loss(model, family.collate(chunk))) for chunk in chunks]
+
+
+@pytest.mark.parametrize("name", ["hivt-64", "hpnet-small"])
+def test_loss_query_runs_the_model_once_per_batch_with_the_two_pass_values(tiny_corpus, name: str) -> None:
+    """selection_values takes loss and prediction from one forward pass; in eval mode they equal, bit for bit,
+    what `loss` and `predict_target` give on their own (so a run's selections do not change)."""
+    meta = metadata(tiny_corpus)
+    family = model_family(name)
+    data = samples(tiny_corpus, family, meta[meta["split"] == "train"]["seq_id"].tolist()[:4], "train")
+    torch.manual_seed(0)
+    model = family.build(dropout=0.1).eval()
+    calls = []
+    hook = model.register_forward_hook(lambda *_: calls.append(1))
+    got = selection_values(family, model, data, batch_size=2)
+    assert len(calls) == 2  # 4 scenes in batches of 2
+    hook.remove()
+    losses = _separate_losses(family, model, [data[:2], data[2:]])
+    assert got["loss"] == (losses[0] * 2 + losses[1] * 2) / 4
+    with torch.no_grad():
+        batch = family.collate(data[:2])
+        loss, pred = family.loss_and_predict(model, batch)
+        assert float(loss) == losses[0]
+        assert torch.equal(pred.loc, family.predict_target(model, batch).loc)
+        assert torch.equal(pred.scale, family.predict_target(model, batch).scale)
+        assert torch.equal(pred.prob, family.predict_target(model, batch).prob)

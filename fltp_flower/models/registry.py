@@ -38,22 +38,24 @@ class ModelFamily:
     collate: Callable[[list[dict]], dict]
     loss: Callable[[torch.nn.Module, dict], torch.Tensor]
     predict_target: Callable[[torch.nn.Module, dict], TargetPrediction]
+    # both from one forward pass: the same values as `loss` and `predict_target` (eval mode: bit for bit)
+    loss_and_predict: Callable[[torch.nn.Module, dict], tuple[torch.Tensor, TargetPrediction]]
     feature_version: str  # cache key part: bump when `featurize` changes
 
 
-def _hivt_loss(model: torch.nn.Module, batch: dict) -> torch.Tensor:
+def _hivt_loss(y_hat: torch.Tensor, pi: torch.Tensor, batch: dict) -> torch.Tensor:
+    """HiVT's training loss of a forward output: y_hat (K, N, T, 4), pi (N, K)."""
     from fltp_flower.models.hivt import targets_in_agent_frame
     from fltp_flower.models.losses import hivt_loss
 
-    y_hat, pi = model(batch)
     reg_mask = ~batch["padding_mask"][:, 20:]
     return hivt_loss(y_hat, pi, targets_in_agent_frame(batch), reg_mask)[0]
 
 
-def _hivt_predict(model: torch.nn.Module, batch: dict) -> TargetPrediction:
+def _hivt_predict(y_hat: torch.Tensor, pi: torch.Tensor, batch: dict) -> TargetPrediction:
+    """The target agents' part of a forward output."""
     from fltp_flower.models.hivt import targets_in_agent_frame
 
-    y_hat, pi = model(batch)
     idx = batch["agent_index"]
     out = y_hat[:, idx].transpose(0, 1)  # (B, K, T, 4)
     return TargetPrediction(
@@ -65,6 +67,11 @@ def _hivt_predict(model: torch.nn.Module, batch: dict) -> TargetPrediction:
     )
 
 
+def _hivt_loss_and_predict(model: torch.nn.Module, batch: dict) -> tuple[torch.Tensor, TargetPrediction]:
+    y_hat, pi = model(batch)
+    return _hivt_loss(y_hat, pi, batch), _hivt_predict(y_hat, pi, batch)
+
+
 def _hivt_family(name: str) -> ModelFamily:
     from fltp_flower.data import hivt_features
     from fltp_flower.models.hivt import HiVT
@@ -74,8 +81,9 @@ def _hivt_family(name: str) -> ModelFamily:
         build=lambda dropout=0.1: HiVT.from_preset(name, dropout=dropout),
         featurize=hivt_features.hivt_sample,
         collate=hivt_features.collate_hivt,
-        loss=_hivt_loss,
-        predict_target=_hivt_predict,
+        loss=lambda model, batch: _hivt_loss(*model(batch), batch),
+        predict_target=lambda model, batch: _hivt_predict(*model(batch), batch),
+        loss_and_predict=_hivt_loss_and_predict,
         feature_version=f"hivt-{hivt_features.FEATURE_VERSION}",
     )
 
@@ -88,10 +96,17 @@ def _hpnet_family(name: str) -> ModelFamily:
     def loss(model: torch.nn.Module, batch: dict) -> torch.Tensor:
         return hpnet_loss(model(batch), batch)[0]
 
-    def predict(model: torch.nn.Module, batch: dict) -> TargetPrediction:
-        loc, scale, prob = model.predict_target(batch)
+    def prediction(model: torch.nn.Module, out: dict[str, torch.Tensor], batch: dict) -> TargetPrediction:
+        loc, scale, prob = model.target_outputs(out, batch)
         y, valid = hpnet_features.target_future(batch)
         return TargetPrediction(loc=loc, scale=scale, prob=prob, y=y, valid=valid)
+
+    def predict(model: torch.nn.Module, batch: dict) -> TargetPrediction:
+        return prediction(model, model(batch), batch)
+
+    def loss_and_predict(model: torch.nn.Module, batch: dict) -> tuple[torch.Tensor, TargetPrediction]:
+        out = model(batch)
+        return hpnet_loss(out, batch)[0], prediction(model, out, batch)
 
     return ModelFamily(
         name=name,
@@ -100,6 +115,7 @@ def _hpnet_family(name: str) -> ModelFamily:
         collate=hpnet_features.collate_hpnet,
         loss=loss,
         predict_target=predict,
+        loss_and_predict=loss_and_predict,
         feature_version=f"hpnet-{hpnet_features.FEATURE_VERSION}",
     )
 
