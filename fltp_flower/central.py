@@ -4,6 +4,7 @@ validation, atomic checkpoints with resume, a metrics CSV."""
 from __future__ import annotations
 
 import csv
+import io
 import os
 import pickle
 import zipfile
@@ -15,7 +16,7 @@ import torch
 from tqdm import tqdm
 
 from fltp_flower.data.errors import DataError
-from fltp_flower.data.files import atomic_write
+from fltp_flower.data.files import atomic_write, atomic_write_text
 from fltp_flower.models.registry import ModelFamily
 from fltp_flower.training import default_device, evaluate, make_optimizer, run_epoch
 
@@ -47,6 +48,39 @@ def _append_row(path: Path, row: dict[str, float]) -> None:
         os.fsync(f.fileno())
 
 
+def _check_resumable(path: Path, state: dict, model_name: str, cfg: CentralConfig) -> None:
+    """DataError naming `path` when its run had another model or settings (the number of epochs may grow when the
+    cosine period stays the same)."""
+    saved = state.get("config")
+    if state.get("model_name") != model_name:
+        raise DataError(path, f"cannot resume: a checkpoint of model {state.get('model_name')!r}, not {model_name!r}")
+    if not isinstance(saved, dict):
+        raise DataError(path, "cannot resume: the checkpoint records no training settings")
+    period = saved.get("t_max") or saved.get("epochs")
+    want = {k: v for k, v in asdict(cfg).items() if k not in ("epochs", "t_max")}
+    differ = sorted(k for k, v in want.items() if saved.get(k) != v)
+    if period != (cfg.t_max or cfg.epochs):
+        differ.append("cosine period (t_max, else epochs)")
+    if differ:
+        raise DataError(path, f"cannot resume: this run has other settings ({', '.join(differ)})")
+
+
+def _keep_rows_up_to(path: Path, epochs: int) -> None:
+    """Rewrite metrics.csv (atomically) with the rows of epochs 1..`epochs` only."""
+    if not path.exists():
+        return
+    with path.open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    kept = [r for r in rows if int(r["epoch"]) <= epochs]
+    if len(kept) == len(rows):
+        return
+    text = io.StringIO()
+    writer = csv.DictWriter(text, fieldnames=list(rows[0]))  # the same dialect as `_append_row`
+    writer.writeheader()
+    writer.writerows(kept)
+    atomic_write_text(path, text.getvalue(), fsync=True)
+
+
 def train_central(
     family: ModelFamily,
     train_samples: Sequence[dict],
@@ -70,6 +104,7 @@ def train_central(
     last_path, metrics_path = out_dir / "last.pt", out_dir / "metrics.csv"
     if resume and last_path.exists():
         state = torch.load(last_path, weights_only=False, map_location=device)
+        _check_resumable(last_path, state, family.name, cfg)
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
@@ -77,6 +112,7 @@ def train_central(
         torch.set_rng_state(state["torch_rng"].cpu())
         if state.get("cuda_rng") is not None and torch.cuda.is_available():
             torch.cuda.set_rng_state_all(state["cuda_rng"])
+        _keep_rows_up_to(metrics_path, start_epoch)  # a row written after the checkpoint is made again
     elif metrics_path.exists():
         metrics_path.unlink()
     metrics: dict[str, float] = {}

@@ -10,6 +10,7 @@ import torch
 
 from fltp_flower.central import CentralConfig, load_checkpoint, train_central
 from fltp_flower.corpus import metadata, open_corpus, samples
+from fltp_flower.data.errors import DataError
 from fltp_flower.models.metrics import per_scene_metrics
 from fltp_flower.models.registry import model_family
 from fltp_flower.training import TrainConfig, batches, evaluate, selection_values, train_local
@@ -104,6 +105,27 @@ def test_central_trainer_resumes_to_the_same_result(tiny, tmp_path: Path) -> Non
     assert [r["epoch"] for r in rows] == ["1", "2"]
     _, model = load_checkpoint(tmp_path / "b" / "best.pt", model_family)
     assert sum(p.numel() for p in model.parameters()) == 653_369
+
+
+def test_central_resume_refuses_other_settings_and_redoes_a_row_past_the_checkpoint(tiny, tmp_path: Path) -> None:
+    family = model_family("hivt-64")
+    first = CentralConfig(epochs=1, batch_size=3, lr=1e-3, seed=1, t_max=2)
+    train_central(family, tiny[0], tiny[1], None, first, tmp_path, progress=False)
+    with pytest.raises(DataError, match=r"last\.pt.*other settings \(lr\)"):
+        train_central(family, tiny[0], tiny[1], None, CentralConfig(epochs=2, batch_size=3, lr=2e-3, seed=1),
+                      tmp_path, resume=True, progress=False)
+    with pytest.raises(DataError, match="cosine period"):
+        train_central(family, tiny[0], tiny[1], None, CentralConfig(epochs=3, batch_size=3, lr=1e-3, seed=1),
+                      tmp_path, resume=True, progress=False)
+    metrics = tmp_path / "metrics.csv"
+    lines = metrics.read_text().splitlines()
+    fake = "2" + lines[1][1:]  # a row of epoch 2 written just before a kill, its checkpoint never saved
+    metrics.write_text("\r\n".join([*lines, fake]) + "\r\n")
+    train_central(family, tiny[0], tiny[1], None, CentralConfig(epochs=2, batch_size=3, lr=1e-3, seed=1), tmp_path,
+                  resume=True, progress=False)
+    rows = list(csv.DictReader(metrics.open()))
+    assert [r["epoch"] for r in rows] == ["1", "2"]
+    assert ",".join(rows[0].values()) == lines[1] and ",".join(rows[1].values()) != fake
 
 
 def test_hpnet_trains_and_answers_queries_through_the_shared_loop(tiny_corpus) -> None:

@@ -19,8 +19,8 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Mapping
-from contextlib import ExitStack
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, fields
 from functools import cache
 from pathlib import Path
@@ -28,7 +28,7 @@ from typing import Any
 
 from fltp_flower.config import RunConfig
 from fltp_flower.data.errors import DataError
-from fltp_flower.data.files import atomic_write, atomic_write_text, file_lock
+from fltp_flower.data.files import atomic_write, file_lock
 from fltp_flower.experiments.studies import Cell, Study
 from fltp_flower.flower_processes import (
     flower_env,
@@ -133,7 +133,7 @@ def same_run_elsewhere(job: Job, root: Path) -> Path | None:
 
 
 def job_work_dir(work: Path, job: Job, root: Path) -> Path:
-    """Where a federated job's run folder lives while it runs, and after a stop until it is resumed:
+    """Where a job's run folder (a central job's checkpoints) lives while it runs, and after a stop until resumed:
     `work/<study>/<size>/<cell>/seed<k>-<key>/` (the job's log path under `work`, without the suffix)."""
     return work / job.log.relative_to(root).with_suffix("")
 
@@ -191,6 +191,20 @@ def complete_log(log: Path, rounds: int) -> bool:
         range(1, rounds + 1))
 
 
+@contextmanager
+def one_process(job: Job, work_dir: Path) -> Iterator[None]:
+    """Hold the job's lock (beside `work_dir`, made here) while the block runs; RuntimeError naming the job at once
+    when another process holds it."""
+    work_dir.mkdir(parents=True, exist_ok=True)
+    lock = ExitStack()
+    try:
+        lock.enter_context(file_lock(work_dir.with_name(work_dir.name + ".lock"), blocking=False))
+    except BlockingIOError:
+        raise RuntimeError(f"{job.cell.name} seed {job.seed}: another process runs it ({work_dir})") from None
+    with lock:
+        yield
+
+
 def run_job(job: Job, flwr_home: Path, runs: Path, progress: Callable[[str], None], timeout_s: float,
             base_env: Mapping[str, str] | None, keep_model: Path | None, work_dir: Path) -> None:
     """Run one job under `flwr_home` (its local SuperLink's folder `runs`); the job's run folder goes to
@@ -199,13 +213,7 @@ def run_job(job: Job, flwr_home: Path, runs: Path, progress: Callable[[str], Non
     last completed round (same code and config: the result of an uninterrupted run), taken as it is when it
     finished, or deleted. One process at a time per job (a lock beside `work_dir`). RuntimeError naming the job
     when the run fails (its run folder is kept, to be resumed)."""
-    work_dir.mkdir(parents=True, exist_ok=True)
-    lock = ExitStack()
-    try:
-        lock.enter_context(file_lock(work_dir.with_name(work_dir.name + ".lock"), blocking=False))
-    except BlockingIOError:
-        raise RuntimeError(f"{job.cell.name} seed {job.seed}: another process runs it ({work_dir})") from None
-    with lock:
+    with one_process(job, work_dir):
         _run_job_locked(job, flwr_home, runs, progress, timeout_s, base_env, keep_model, work_dir)
 
 
@@ -282,26 +290,43 @@ def copy_atomic(src: Path, dst: Path) -> None:
     atomic_write(dst, lambda f: f.write(data))
 
 
-def run_central_job(job: Job, progress: Callable[[str], None], base_env: Mapping[str, str] | None = None) -> None:
-    """`fltp train-central` on the manifest the federated cells of this seed use; keeps its metrics.csv."""
+def run_central_job(job: Job, progress: Callable[[str], None], base_env: Mapping[str, str] | None,
+                    work_dir: Path) -> None:
+    """`fltp train-central` on the manifest the federated cells of this seed use; keeps its metrics.csv as the
+    job's log. Its checkpoints live in `work_dir` while it runs: a stopped job goes on after its last completed
+    epoch (`--resume`) when begun with the same code, else starts afresh. One process at a time per job."""
+    with one_process(job, work_dir):
+        _run_central_locked(job, progress, base_env, work_dir)
+
+
+def _run_central_locked(job: Job, progress: Callable[[str], None], base_env: Mapping[str, str] | None,
+                        work_dir: Path) -> None:
     from fltp_flower.corpus import ensure_manifest, manifest_path, open_corpus
 
     c = job.cell.config
     corpus = open_corpus(str(c["data"]))
     ensure_manifest(corpus, job.cell.clients, float(c["alpha"]), job.seed, int(c["val-size"]))
     manifest = manifest_path(corpus, job.cell.clients, float(c["alpha"]), job.seed, int(c["val-size"]))
-    with tempfile.TemporaryDirectory(prefix="fltp-central-") as out:
-        cmd = job.command(manifest=manifest, out=Path(out))
-        progress(" ".join(_quote(a) for a in cmd))
-        env = {**(os.environ if base_env is None else base_env), "OMP_NUM_THREADS": "2"}
-        proc = subprocess.run(cmd, check=False, env=env, capture_output=True, text=True)
-        metrics = Path(out) / "metrics.csv"
-        if proc.returncode != 0 or not is_finished(metrics, job.cell.length):
-            raise RuntimeError(f"{job.cell.name} seed {job.seed}: train-central failed (exit {proc.returncode}):\n"
-                               + (proc.stdout + proc.stderr)[-3000:])
-        text = metrics.read_text()
-    job.log.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(job.log, text)
+    out = work_dir / "central"
+    code = (work_dir / CODE_FILE).read_text().strip() if (work_dir / CODE_FILE).is_file() else ""
+    resume = code == code_digest() and (out / "last.pt").is_file()
+    if resume:
+        progress(f"going on from {out / 'last.pt'}")
+    else:
+        if out.exists():
+            progress(f"not resumable ({out}: begun with other code): starting afresh")
+        shutil.rmtree(out, ignore_errors=True)
+        (work_dir / CODE_FILE).write_text(code_digest() + "\n")
+    cmd = job.command(manifest=manifest, out=out) + (["--resume"] if resume else [])
+    progress(" ".join(_quote(a) for a in cmd))
+    env = {**(os.environ if base_env is None else base_env), "OMP_NUM_THREADS": "2"}
+    proc = subprocess.run(cmd, check=False, env=env, capture_output=True, text=True)
+    metrics = out / "metrics.csv"
+    if proc.returncode != 0 or not is_finished(metrics, job.cell.length):
+        raise RuntimeError(f"{job.cell.name} seed {job.seed}: train-central failed (exit {proc.returncode}; its "
+                           f"folder kept in {work_dir}, to be resumed):\n" + (proc.stdout + proc.stderr)[-3000:])
+    copy_atomic(metrics, job.log)
+    shutil.rmtree(work_dir, ignore_errors=True)
     progress(f"{job.cell.length} epochs")
 
 
@@ -344,7 +369,7 @@ def run_study(study: Study, size: str, seeds: list[int] | None, root: Path,
             started = time.monotonic()
             say = (lambda msg, j=job: echo(f"  {j.cell.name} seed {j.seed}: {msg}"))
             if job.cell.central:
-                run_central_job(job, say, base_env)
+                run_central_job(job, say, base_env, job_work_dir(work, job, root))
             else:
                 if own and ports is None:  # its SuperLink on free ports, picked as the first run starts it and
                     ports = own_local_superlink_env()  # kept for every run: beside `make run` or another study

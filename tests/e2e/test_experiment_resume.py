@@ -72,3 +72,53 @@ def test_a_stopped_study_goes_on_from_the_last_completed_round(flower, tmp_path)
               base_env=flower.env, work=work)
     assert any("not resumable" in line and "begun with other code" in line for line in said), said
     assert is_finished(second.log, second.cell.length) and "resumed-after-round" not in read_metadata(second.log)
+
+
+def test_a_stopped_centralized_cell_goes_on_from_its_last_epoch(flower, tmp_path, monkeypatch) -> None:
+    """A central cell keeps its checkpoints in its work folder: stopped after epoch 1 of 2 it is resumed there
+    (`--resume`: the epoch-1 row kept, epoch 2 trained once); left by other code it starts afresh."""
+    from fltp_flower.corpus import ensure_manifest, manifest_path, open_corpus
+    from fltp_flower.experiments.runner import CODE_FILE, Job, code_digest, run_central_job
+    from fltp_flower.experiments.studies import SMOKE, Cell
+
+    cell = Cell("centralized", {**SMOKE, "kind": "central", "epochs": 2}, 4)
+    root, work = tmp_path / "experiments", tmp_path / "work"
+    job = Job(cell, 0, root / "smoke" / "smoke" / cell.name / f"seed0-{cell.key(0)}.csv")
+    work_dir = job_work_dir(work, job, root)
+    monkeypatch.setenv("FLTP_DATA_HOME", flower.env["FLTP_DATA_HOME"])  # the session's tiny city
+    corpus = open_corpus(SMOKE["data"])
+    ensure_manifest(corpus, 4, SMOKE["alpha"], 0, SMOKE["val-size"])
+    out = work_dir / "central"
+    proc = subprocess.Popen(job.command(manifest=manifest_path(corpus, 4, SMOKE["alpha"], 0, SMOKE["val-size"]),
+                                        out=out), env=flower.env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 600
+        while not (out / "last.pt").exists() and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.05)
+        assert proc.poll() is None, "train-central ended before its first checkpoint"
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    first_row = (out / "metrics.csv").read_text().splitlines()[1]
+    (work_dir / CODE_FILE).write_text(code_digest() + "\n")
+    said: list[str] = []
+    run_central_job(job, said.append, flower.env, work_dir)
+    assert any(line.startswith("going on from") for line in said), said
+    assert any(line.endswith("--resume") for line in said), said
+    rows = job.log.read_text().splitlines()
+    assert [r.split(",")[0] for r in rows[1:]] == ["1", "2"] and rows[1] == first_row
+    assert not work_dir.exists()  # checkpoints gone once the log is kept
+
+    # the same folder left by other code: deleted, the cell trained from its first epoch
+    out.mkdir(parents=True)
+    (out / "last.pt").write_bytes(b"from another version")
+    (work_dir / CODE_FILE).write_text("not this code\n")
+    job.log.unlink()
+    said.clear()
+    run_central_job(job, said.append, flower.env, work_dir)
+    assert any("not resumable" in line and "starting afresh" in line for line in said), said
+    assert not any(line.endswith("--resume") for line in said)
+    assert [r.split(",")[0] for r in job.log.read_text().splitlines()[1:]] == ["1", "2"]
