@@ -64,7 +64,9 @@ def run_cmd(study: str, size: str = "small", seeds: str | None = SEEDS_OPTION,
                                                     "(outside the repository: weights are not committed)"),
             work: Path | None = typer.Option(None, help="where runs in progress keep their folders (checkpoints), so a "
                                       "stopped study goes on from the last completed round; default "
-                                      "$FLTP_RUNS_HOME/experiments (~/fltp-runs/experiments)")) -> None:
+                                      "$FLTP_RUNS_HOME/experiments (~/fltp-runs/experiments)"),
+            parallel: int = typer.Option(1, min=1, help="runs at once, each with a Flower SuperLink of its own (same "
+                                         "results; worth it where one run leaves cores idle)")) -> None:
     """Run the study's missing cells x seeds (finished ones, by config hash, are skipped), then its report."""
     from fltp_flower.experiments.results import write_report
     from fltp_flower.experiments.runner import run_study
@@ -74,7 +76,7 @@ def run_cmd(study: str, size: str = "small", seeds: str | None = SEEDS_OPTION,
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     try:
         run_study(s, size, _seeds(seeds), root, echo=lambda m: typer.echo(m), keep_models=keep_models,
-                  work=work or runs_home() / "experiments")
+                  work=work or runs_home() / "experiments", parallel=parallel)
     except RuntimeError as exc:
         typer.echo(f"[experiment] stopped: {exc}", err=True)
         raise typer.Exit(1) from None

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import queue
 import re
 import shutil
 import subprocess
@@ -20,6 +21,7 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable, Iterator, Mapping
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, fields
 from functools import cache
@@ -330,17 +332,31 @@ def _run_central_locked(job: Job, progress: Callable[[str], None], base_env: Map
     progress(f"{job.cell.length} epochs")
 
 
+@dataclass
+class _Slot:
+    """Where one of the runs going on at once lives: its Flower home, its SuperLink's runs folder and ports."""
+
+    home: Path
+    runs: Path
+    ports: dict[str, str] | None = None
+
+
 def run_study(study: Study, size: str, seeds: list[int] | None, root: Path,
               echo: Callable[[str], None] = print, timeout_s: float = 6 * 3600,
               flwr_home: Path | None = None, runs: Path | None = None,
               base_env: Mapping[str, str] | None = None, keep_models: Path | None = None,
-              work: Path | None = None) -> list[Job]:
+              work: Path | None = None, parallel: int = 1) -> list[Job]:
     """Run the jobs whose logs are missing (or torn); returns every job of the study. Without `flwr_home`
     the study gets a Flower home of its own, and the local SuperLink it starts (on free ports) is stopped at the
     end (by PID); with one (and its SuperLink's `runs` folder) that SuperLink is used and left running. With
     `keep_models`, each federated run's final global model is kept as `kept_model_path(...)` under it. With
     `work`, a federated run keeps its folder under it while it runs (`job_work_dir`), so that a study stopped
-    mid-run goes on from the run's last completed round next time (without: a scratch folder, lost at the end)."""
+    mid-run goes on from the run's last completed round next time (without: a scratch folder, lost at the end).
+    `parallel` > 1 runs that many jobs at once, each in a Flower home (and SuperLink) of its own (so not with
+    `flwr_home`); results are the same as one at a time. A failure or a stop ends every run in progress (each goes
+    on from its last completed round next time) and raises."""
+    if parallel < 1 or (parallel > 1 and flwr_home is not None):
+        raise ValueError(f"parallel={parallel}: at least 1, and above 1 only with Flower homes of the study's own")
     todo = jobs(study, size, seeds, root)
     left = [j for j in todo if not is_finished(j.log, j.cell.length)]
     echo(f"[experiment] {study.name} ({size}): {len(todo)} runs, {len(todo) - len(left)} already done")
@@ -355,32 +371,72 @@ def run_study(study: Study, size: str, seeds: list[int] | None, root: Path,
         return todo
     own = flwr_home is None
     scratch = Path(tempfile.mkdtemp(prefix="fltp-exp-")) if own else None
-    home = scratch / "flwr-home" if scratch else flwr_home
-    runs_dir = scratch / "runs" if scratch else (runs or Path(tempfile.mkdtemp(prefix="fltp-exp-runs-")))
+    if scratch:
+        slots = [_Slot(scratch / f"flwr-home{f'-{i}' if i else ''}", scratch / f"runs{f'-{i}' if i else ''}")
+                 for i in range(parallel)]
+    else:
+        slots = [_Slot(flwr_home, runs or Path(tempfile.mkdtemp(prefix="fltp-exp-runs-")))]  # type: ignore[arg-type]
     temporary_work = None if work or scratch else Path(tempfile.mkdtemp(prefix="fltp-exp-work-"))
     work = work or temporary_work or scratch / "work"  # type: ignore[operator]
+    free: queue.SimpleQueue[_Slot] = queue.SimpleQueue()
+    for slot in slots:
+        free.put(slot)
+    lock, stopping = threading.Lock(), threading.Event()
     durations: list[float] = []
-    ports: dict[str, str] | None = None
-    try:
-        for i, job in enumerate(left, 1):
-            eta = "" if not durations else f", ETA {sum(durations) / len(durations) * (len(left) - i + 1) / 60:.0f} min"
-            echo(f"[experiment] run {i}/{len(left)}: {job.cell.name} seed {job.seed}{eta}\n  "
-                 + " ".join(_quote(a) for a in job.command()))
+    begun = [0]
+
+    def say(msg: str) -> None:
+        with lock:
+            echo(msg)
+
+    def run_one(job: Job) -> None:
+        if stopping.is_set():
+            return
+        slot = free.get()
+        try:
+            with lock:
+                begun[0] += 1
+                mean = sum(durations) / len(durations) if durations else 0.0
+                eta = f", ETA {mean * (len(left) - begun[0] + 1) / len(slots) / 60:.0f} min" if durations else ""
+                echo(f"[experiment] run {begun[0]}/{len(left)}: {job.cell.name} seed {job.seed}{eta}\n  "
+                     + " ".join(_quote(a) for a in job.command()))
             started = time.monotonic()
-            say = (lambda msg, j=job: echo(f"  {j.cell.name} seed {j.seed}: {msg}"))
-            if job.cell.central:
-                run_central_job(job, say, base_env, job_work_dir(work, job, root))
+            progress = (lambda msg, j=job: say(f"  {j.cell.name} seed {j.seed}: {msg}"))
+            env = base_env if base_env is not None else os.environ
+            if job.cell.central:  # FLWR_HOME marks it as the slot's process, so that a stop ends it too
+                env = {**env, "FLWR_HOME": str(slot.home)} if own else env
+                run_central_job(job, progress, env, job_work_dir(work, job, root))
             else:
-                if own and ports is None:  # its SuperLink on free ports, picked as the first run starts it and
-                    ports = own_local_superlink_env()  # kept for every run: beside `make run` or another study
+                if own and slot.ports is None:  # its SuperLink on free ports, picked as the first run starts it
+                    slot.ports = own_local_superlink_env()  # and kept for every run: beside `make run` or a study
                 keep = None if keep_models is None else kept_model_path(keep_models, job, root)
-                env = base_env if ports is None else {**(os.environ if base_env is None else base_env), **ports}
-                run_job(job, home, runs_dir, say, timeout_s, env, keep, job_work_dir(work, job, root))
-            durations.append(time.monotonic() - started)
-            echo(f"[experiment] done in {durations[-1]:.0f} s -> {job.log}")
+                env = base_env if slot.ports is None else {**env, **slot.ports}
+                run_job(job, slot.home, slot.runs, progress, timeout_s, env, keep, job_work_dir(work, job, root))
+            with lock:
+                durations.append(time.monotonic() - started)
+                echo(f"[experiment] done in {durations[-1]:.0f} s -> {job.log}")
+        except BaseException:
+            stopping.set()
+            raise
+        finally:
+            free.put(slot)
+
+    pool = ThreadPoolExecutor(len(slots)) if len(slots) > 1 else None
+    try:
+        if pool is None:
+            for job in left:
+                run_one(job)
+        else:
+            for future in [pool.submit(run_one, job) for job in left]:
+                future.result()  # the first failure, in job order
     finally:
+        stopping.set()
         if own:
-            stop_processes_with_home(home)
+            for slot in slots:
+                stop_processes_with_home(slot.home)
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
+        if scratch is not None:
             shutil.rmtree(scratch, ignore_errors=True)
         if temporary_work is not None:
             shutil.rmtree(temporary_work, ignore_errors=True)

@@ -59,8 +59,10 @@ def test_smoke_study_runs_skips_finished_cells_and_rebuilds_its_report(flower, t
     torn.write_bytes(torn.read_bytes()[:120])
     assert not is_finished(torn, 2)  # a torn log is re-run by the next `run`
 
-    # ... by a study with a Flower home of its own, beside another local SuperLink on the default port: its
-    # own SuperLink listens on free ports
+    # ... by a study with Flower homes of its own, beside another local SuperLink on the default port: its own
+    # SuperLinks listen on free ports. With the other logs gone too and two runs at once, the results are the same.
+    for job in jobs(study, "smoke", None, root):
+        job.log.unlink(missing_ok=True)
     with socket.socket() as other:
         try:
             other.bind(("127.0.0.1", DEFAULT_SUPERLINK_PORT))
@@ -68,5 +70,10 @@ def test_smoke_study_runs_skips_finished_cells_and_rebuilds_its_report(flower, t
         except OSError:  # already taken (a `make run` or a study on this machine): just as good
             pass
         rerun: list[str] = []
-        run_study(study, "smoke", None, root, echo=rerun.append, base_env=flower.env)
-    assert rerun[0] == "[experiment] smoke (smoke): 3 runs, 2 already done" and is_finished(torn, 2)
+        run_study(study, "smoke", None, root, echo=rerun.append, base_env=flower.env, parallel=2)
+    assert rerun[0] == "[experiment] smoke (smoke): 3 runs, 0 already done" and is_finished(torn, 2)
+    starts = [i for i, line in enumerate(rerun) if line.startswith("[experiment] run ")]
+    ends = [i for i, line in enumerate(rerun) if line.startswith("[experiment] done in")]
+    assert len(starts) == len(ends) == 3 and starts[1] < ends[0]  # the second run began before the first ended
+    write_report(study, "smoke", None, root)
+    assert (report.parent / "results.csv").read_bytes() == first_csv
