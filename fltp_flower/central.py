@@ -65,12 +65,31 @@ def _check_resumable(path: Path, state: dict, model_name: str, cfg: CentralConfi
         raise DataError(path, f"cannot resume: this run has other settings ({', '.join(differ)})")
 
 
+def _read_rows(path: Path) -> list[dict[str, str]]:
+    """metrics.csv's rows; DataError naming the file when a row has no integer epoch."""
+    with path.open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    for i, row in enumerate(rows, 2):
+        try:
+            int(row.get("epoch") or "")
+        except ValueError:
+            raise DataError(path, f"line {i}: no epoch number ({row.get('epoch')!r})") from None
+    return rows
+
+
+def _last_row_metrics(path: Path) -> dict[str, float]:
+    """The validation metrics of metrics.csv's last row (a resumed run that had nothing left to train)."""
+    rows = _read_rows(path) if path.exists() else []
+    if not rows:
+        return {}
+    return {k: float(v) for k, v in rows[-1].items() if k not in ("epoch", "lr", "train_loss") and v != ""}
+
+
 def _keep_rows_up_to(path: Path, epochs: int) -> None:
     """Rewrite metrics.csv (atomically) with the rows of epochs 1..`epochs` only."""
     if not path.exists():
         return
-    with path.open(newline="") as f:
-        rows = list(csv.DictReader(f))
+    rows = _read_rows(path)
     kept = [r for r in rows if int(r["epoch"]) <= epochs]
     if len(kept) == len(rows):
         return
@@ -103,12 +122,16 @@ def train_central(
     start_epoch, best = 0, float("inf")
     last_path, metrics_path = out_dir / "last.pt", out_dir / "metrics.csv"
     if resume and last_path.exists():
-        state = torch.load(last_path, weights_only=False, map_location=device)
+        state = read_checkpoint_file(last_path)  # DataError naming it when unreadable
+        if not isinstance(state, dict):
+            raise DataError(last_path, "cannot resume: not a train-central checkpoint")
         _check_resumable(last_path, state, family.name, cfg)
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
         start_epoch, best = state["epoch"] + 1, state["best_minFDE"]
+        if start_epoch > cfg.epochs:
+            raise DataError(last_path, f"cannot resume: it is past epoch {cfg.epochs} already (epoch {start_epoch})")
         torch.set_rng_state(state["torch_rng"].cpu())
         if state.get("cuda_rng") is not None and torch.cuda.is_available():
             torch.cuda.set_rng_state_all(state["cuda_rng"])
@@ -137,11 +160,11 @@ def train_central(
             "model_name": family.name,
             "config": asdict(cfg),
         }
-        save_atomic(state, last_path)
-        if metrics["minFDE"] < best:
+        if metrics["minFDE"] < best:  # best.pt first: a kill between the two saves redoes the epoch, and both
             best = metrics["minFDE"]
             save_atomic({"model": model.state_dict(), "model_name": family.name, "epoch": epoch}, out_dir / "best.pt")
-    return metrics
+        save_atomic(state, last_path)
+    return metrics or _last_row_metrics(metrics_path)
 
 
 UNREADABLE_ERRORS = (RuntimeError, EOFError, ValueError, OSError, KeyError, IndexError, AttributeError, ImportError,

@@ -45,15 +45,26 @@ def run_config_arg(run_config: dict[str, object]) -> str:
 
 def free_port() -> int:
     """A TCP port on 127.0.0.1 that nothing listens on now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+    return free_ports(1)[0]
 
 
-def own_local_superlink_env() -> dict[str, str]:
-    """Environment for `flwr run` to start its local SuperLink on free ports instead of 39091/39093 (Flower 1.42
-    reads these), so it runs beside a study or `make run`."""
-    return {"FLWR_LOCAL_SUPERLINK_HTTP_API_PORT": str(free_port()), "FLWR_LOCAL_CONTROL_API_PORT": str(free_port())}
+def free_ports(count: int) -> list[int]:
+    """`count` distinct TCP ports on 127.0.0.1 that nothing listens on now (all held open while they are picked)."""
+    sockets = [socket.socket() for _ in range(count)]
+    try:
+        for s in sockets:
+            s.bind(("127.0.0.1", 0))
+        return [int(s.getsockname()[1]) for s in sockets]
+    finally:
+        for s in sockets:
+            s.close()
+
+
+def own_local_superlink_env(ports: tuple[int, int] | None = None) -> dict[str, str]:
+    """Environment for `flwr run` to start its local SuperLink on free ports (or `ports`: HTTP API, control API)
+    instead of 39091/39093 (Flower 1.42 reads these), so it runs beside a study or `make run`."""
+    http, control = ports or free_ports(2)
+    return {"FLWR_LOCAL_SUPERLINK_HTTP_API_PORT": str(http), "FLWR_LOCAL_CONTROL_API_PORT": str(control)}
 
 
 def processes_with_home(flwr_home: str | Path) -> list[int]:
@@ -71,9 +82,9 @@ def processes_with_home(flwr_home: str | Path) -> list[int]:
     return pids
 
 
-def stop_processes_with_home(flwr_home: str | Path, timeout_s: float = 10.0) -> list[int]:
+def stop_processes_with_home(flwr_home: str | Path, timeout_s: float = 10.0, kill: bool = False) -> list[int]:
     """SIGTERM every process of `flwr_home` (e.g. the local SuperLink `flwr run` left running); wait up to
-    `timeout_s` for them to end. Returns the PIDs signalled."""
+    `timeout_s` for them to end; with `kill`, SIGKILL those still there then. Returns the PIDs signalled."""
     pids = processes_with_home(flwr_home)
     for pid in pids:
         try:
@@ -83,6 +94,11 @@ def stop_processes_with_home(flwr_home: str | Path, timeout_s: float = 10.0) -> 
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline and processes_with_home(flwr_home):
         time.sleep(0.2)
+    for pid in processes_with_home(flwr_home) if kill else []:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
     return pids
 
 

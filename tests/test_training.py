@@ -11,7 +11,8 @@ import torch
 from fltp_flower.central import CentralConfig, load_checkpoint, train_central
 from fltp_flower.corpus import metadata, open_corpus, samples
 from fltp_flower.data.errors import DataError
-from fltp_flower.models.metrics import per_scene_metrics
+from fltp_flower.models.hivt import targets_in_agent_frame
+from fltp_flower.models.metrics import MetricSums, per_scene_metrics
 from fltp_flower.models.registry import model_family
 from fltp_flower.training import TrainConfig, batches, evaluate, selection_values, train_local
 
@@ -168,10 +169,19 @@ def test_loss_query_runs_the_model_once_per_batch_with_the_two_pass_values(tiny_
     hook.remove()
     losses = _separate_losses(family, model, [data[:2], data[2:]])
     assert got["loss"] == (losses[0] * 2 + losses[1] * 2) / 4
+    sums = MetricSums()  # NLL and AU from a separate forward pass per batch
     with torch.no_grad():
-        batch = family.collate(data[:2])
-        loss, pred = family.loss_and_predict(model, batch)
-        assert float(loss) == losses[0]
-        assert torch.equal(pred.loc, family.predict_target(model, batch).loc)
-        assert torch.equal(pred.scale, family.predict_target(model, batch).scale)
-        assert torch.equal(pred.prob, family.predict_target(model, batch).prob)
+        for chunk in (data[:2], data[2:]):
+            batch = family.collate(chunk)
+            if name.startswith("hpnet"):  # the model's own target read-out, not the family's
+                loc, scale, prob = model.predict_target(batch)
+                y, valid = family.predict_target(model, batch).y, family.predict_target(model, batch).valid
+            else:
+                y_hat, pi = model(batch)
+                idx = batch["agent_index"]
+                loc, scale = y_hat[:, idx, :, :2].transpose(0, 1), y_hat[:, idx, :, 2:].transpose(0, 1)
+                prob = torch.softmax(pi[idx], dim=-1)
+                y, valid = targets_in_agent_frame(batch)[idx], ~batch["padding_mask"][idx, 20:]
+            sums.update(loc, scale, prob, y, valid)
+    separate = sums.compute()
+    assert got["nll"] == separate["NLL"] and got["au"] == separate["AU"]

@@ -56,6 +56,13 @@ def list_cmd(size: str = "small") -> None:
             typer.echo(f"    {cell.name}  (C={cell.clients}, {what})")
 
 
+def _exit_on_sigterm(*_: object) -> None:
+    """The first SIGTERM ends the study (SystemExit, so its clean-up runs); later ones are ignored, so that a second
+    `kill` cannot cut that clean-up short and leave processes behind."""
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    sys.exit(143)
+
+
 @experiment_app.command("run")
 def run_cmd(study: str, size: str = "small", seeds: str | None = SEEDS_OPTION,
             root: Path = ROOT_OPTION, report: bool = True,
@@ -73,7 +80,7 @@ def run_cmd(study: str, size: str = "small", seeds: str | None = SEEDS_OPTION,
 
     s = _study(study, size)
     # `kill PID` (SIGTERM) ends the study like Ctrl-C: its SuperLink stopped, the run in progress kept in `work`
-    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
+    signal.signal(signal.SIGTERM, _exit_on_sigterm)
     try:
         run_study(s, size, _seeds(seeds), root, echo=lambda m: typer.echo(m), keep_models=keep_models,
                   work=work or runs_home() / "experiments", parallel=parallel)

@@ -21,7 +21,7 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable, Iterator, Mapping
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import FIRST_EXCEPTION, Future, ThreadPoolExecutor, wait
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, fields
 from functools import cache
@@ -34,6 +34,7 @@ from fltp_flower.data.files import atomic_write, file_lock
 from fltp_flower.experiments.studies import Cell, Study
 from fltp_flower.flower_processes import (
     flower_env,
+    free_ports,
     own_local_superlink_env,
     simulation_command,
     stop_processes_with_home,
@@ -208,7 +209,8 @@ def one_process(job: Job, work_dir: Path) -> Iterator[None]:
 
 
 def run_job(job: Job, flwr_home: Path, runs: Path, progress: Callable[[str], None], timeout_s: float,
-            base_env: Mapping[str, str] | None, keep_model: Path | None, work_dir: Path) -> None:
+            base_env: Mapping[str, str] | None, keep_model: Path | None, work_dir: Path,
+            stop: threading.Event | None = None) -> None:
     """Run one job under `flwr_home` (its local SuperLink's folder `runs`); the job's run folder goes to
     `work_dir`. Copy the round log to `job.log` (and, with `keep_model`, the final global model there), then
     delete `work_dir` (weights). What an earlier attempt left in `work_dir` (`resumable_run`) is resumed after its
@@ -216,11 +218,12 @@ def run_job(job: Job, flwr_home: Path, runs: Path, progress: Callable[[str], Non
     finished, or deleted. One process at a time per job (a lock beside `work_dir`). RuntimeError naming the job
     when the run fails (its run folder is kept, to be resumed)."""
     with one_process(job, work_dir):
-        _run_job_locked(job, flwr_home, runs, progress, timeout_s, base_env, keep_model, work_dir)
+        _run_job_locked(job, flwr_home, runs, progress, timeout_s, base_env, keep_model, work_dir, stop)
 
 
 def _run_job_locked(job: Job, flwr_home: Path, runs: Path, progress: Callable[[str], None], timeout_s: float,
-                    base_env: Mapping[str, str] | None, keep_model: Path | None, work_dir: Path) -> None:
+                    base_env: Mapping[str, str] | None, keep_model: Path | None, work_dir: Path,
+                    stop: threading.Event | None) -> None:
     extra: dict[str, Any] = {"output-dir": str(work_dir)}
     state, earlier, found = resumable_run(work_dir, job, extra)
     if state in ("none", "discard"):
@@ -234,7 +237,9 @@ def _run_job_locked(job: Job, flwr_home: Path, runs: Path, progress: Callable[[s
     if state == "resume":
         extra["resume"] = str(earlier)
     if state != "finished":
-        _run_flwr(job, flwr_home, runs, progress, timeout_s, base_env, work_dir, extra)
+        if stop is not None and stop.is_set():
+            raise RuntimeError(f"{job.cell.name} seed {job.seed}: not started, the study is stopping")
+        _run_flwr(job, flwr_home, runs, progress, timeout_s, base_env, work_dir, extra, stop)
     run_folder = earlier or max((p for p in work_dir.glob("*") if p.is_dir()), default=None)
     log = run_folder / "rounds.mcap" if run_folder else None
     if log is None or not complete_log(log, job.cell.length) or not (run_folder / "final_model.pt").exists():
@@ -247,7 +252,8 @@ def _run_job_locked(job: Job, flwr_home: Path, runs: Path, progress: Callable[[s
 
 
 def _run_flwr(job: Job, flwr_home: Path, runs: Path, progress: Callable[[str], None], timeout_s: float,
-              base_env: Mapping[str, str] | None, work_dir: Path, extra: dict[str, Any]) -> None:
+              base_env: Mapping[str, str] | None, work_dir: Path, extra: dict[str, Any],
+              stop: threading.Event | None = None) -> None:
     """`flwr run` of `job` with `extra` run-config entries; progress from its streamed output; waits for the
     run's final model (`flwr run --stream` may return before the ServerApp has written it). RuntimeError with
     the output's tail when `flwr run` fails."""
@@ -278,7 +284,7 @@ def _run_flwr(job: Job, flwr_home: Path, runs: Path, progress: Callable[[str], N
         raise RuntimeError(f"{job.cell.name} seed {job.seed}: flwr run failed (exit {proc.returncode}; run folder "
                            f"kept in {work_dir}); last output:\n" + "\n".join(tail))
     deadline = time.monotonic() + FINAL_OUTPUT_WAIT_S  # not for ever: a run whose SuperLink ended writes nothing
-    while time.monotonic() < deadline and not list(work_dir.glob("*/final_model.pt")):
+    while time.monotonic() < deadline and not list(work_dir.glob("*/final_model.pt")) and not (stop and stop.is_set()):
         time.sleep(1.0)
     if not list(work_dir.glob("*/final_model.pt")):
         raise RuntimeError(f"{job.cell.name} seed {job.seed}: no final model in {work_dir}; last output:\n"
@@ -292,6 +298,16 @@ def copy_atomic(src: Path, dst: Path) -> None:
     atomic_write(dst, lambda f: f.write(data))
 
 
+def central_manifest(job: Job) -> Path:
+    """The manifest of the federated cells of `job`'s seed (made, with its data, when missing)."""
+    from fltp_flower.corpus import ensure_manifest, manifest_path, open_corpus
+
+    c = job.cell.config
+    corpus = open_corpus(str(c["data"]))
+    ensure_manifest(corpus, job.cell.clients, float(c["alpha"]), job.seed, int(c["val-size"]))
+    return manifest_path(corpus, job.cell.clients, float(c["alpha"]), job.seed, int(c["val-size"]))
+
+
 def run_central_job(job: Job, progress: Callable[[str], None], base_env: Mapping[str, str] | None,
                     work_dir: Path) -> None:
     """`fltp train-central` on the manifest the federated cells of this seed use; keeps its metrics.csv as the
@@ -303,20 +319,25 @@ def run_central_job(job: Job, progress: Callable[[str], None], base_env: Mapping
 
 def _run_central_locked(job: Job, progress: Callable[[str], None], base_env: Mapping[str, str] | None,
                         work_dir: Path) -> None:
-    from fltp_flower.corpus import ensure_manifest, manifest_path, open_corpus
+    from fltp_flower.central import read_checkpoint_file
 
-    c = job.cell.config
-    corpus = open_corpus(str(c["data"]))
-    ensure_manifest(corpus, job.cell.clients, float(c["alpha"]), job.seed, int(c["val-size"]))
-    manifest = manifest_path(corpus, job.cell.clients, float(c["alpha"]), job.seed, int(c["val-size"]))
+    manifest = central_manifest(job)
     out = work_dir / "central"
     code = (work_dir / CODE_FILE).read_text().strip() if (work_dir / CODE_FILE).is_file() else ""
-    resume = code == code_digest() and (out / "last.pt").is_file()
+    why = "" if (out / "last.pt").is_file() else "no checkpoint"
+    if not why and code != code_digest():
+        why = "begun with other code"
+    if not why:
+        try:
+            read_checkpoint_file(out / "last.pt")
+        except DataError as exc:
+            why = str(exc)
+    resume = not why
     if resume:
         progress(f"going on from {out / 'last.pt'}")
     else:
         if out.exists():
-            progress(f"not resumable ({out}: begun with other code): starting afresh")
+            progress(f"not resumable ({out}: {why}): starting afresh")
         shutil.rmtree(out, ignore_errors=True)
         (work_dir / CODE_FILE).write_text(code_digest() + "\n")
     cmd = job.command(manifest=manifest, out=out) + (["--resume"] if resume else [])
@@ -384,6 +405,7 @@ def run_study(study: Study, size: str, seeds: list[int] | None, root: Path,
     lock, stopping = threading.Lock(), threading.Event()
     durations: list[float] = []
     begun = [0]
+    first_error: list[BaseException] = []  # the failure that stopped the study, not the runs it then ended
 
     def say(msg: str) -> None:
         with lock:
@@ -407,33 +429,49 @@ def run_study(study: Study, size: str, seeds: list[int] | None, root: Path,
                 env = {**env, "FLWR_HOME": str(slot.home)} if own else env
                 run_central_job(job, progress, env, job_work_dir(work, job, root))
             else:
-                if own and slot.ports is None:  # its SuperLink on free ports, picked as the first run starts it
-                    slot.ports = own_local_superlink_env()  # and kept for every run: beside `make run` or a study
                 keep = None if keep_models is None else kept_model_path(keep_models, job, root)
                 env = base_env if slot.ports is None else {**env, **slot.ports}
-                run_job(job, slot.home, slot.runs, progress, timeout_s, env, keep, job_work_dir(work, job, root))
+                run_job(job, slot.home, slot.runs, progress, timeout_s, env, keep, job_work_dir(work, job, root),
+                        stopping)
             with lock:
                 durations.append(time.monotonic() - started)
                 echo(f"[experiment] done in {durations[-1]:.0f} s -> {job.log}")
-        except BaseException:
+        except BaseException as exc:
+            with lock:
+                first_error.append(exc)
             stopping.set()
             raise
         finally:
             free.put(slot)
 
+    if own:  # each slot's SuperLink on ports of its own (distinct, free now): beside `make run` or another study
+        ports = free_ports(2 * len(slots))
+        for i, slot in enumerate(slots):
+            slot.ports = own_local_superlink_env((ports[2 * i], ports[2 * i + 1]))
     pool = ThreadPoolExecutor(len(slots)) if len(slots) > 1 else None
+    futures: list[Future] = []
     try:
         if pool is None:
             for job in left:
                 run_one(job)
         else:
-            for future in [pool.submit(run_one, job) for job in left]:
-                future.result()  # the first failure, in job order
+            for job in left:  # data and manifests made here, not in a worker thread (their builders fork)
+                if job.cell.central:
+                    central_manifest(job)
+            futures = [pool.submit(run_one, job) for job in left]
+            wait(futures, return_when=FIRST_EXCEPTION)
+            if first_error:
+                raise first_error[0]
     finally:
         stopping.set()
-        if own:
-            for slot in slots:
-                stop_processes_with_home(slot.home)
+        rounds = 0
+        while True:  # until no worker is left: one may start a process just after a stop, so stop again
+            if own:
+                for slot in slots:
+                    stop_processes_with_home(slot.home, kill=rounds > 0)
+            if not futures or not wait(futures, timeout=2.0)[1]:
+                break
+            rounds += 1
         if pool is not None:
             pool.shutdown(wait=True, cancel_futures=True)
         if scratch is not None:

@@ -101,6 +101,7 @@ def _hpnet_family(name: str) -> ModelFamily:
         y, valid = hpnet_features.target_future(batch)
         return TargetPrediction(loc=loc, scale=scale, prob=prob, y=y, valid=valid)
 
+    @torch.no_grad()  # as HPNet.predict_target
     def predict(model: torch.nn.Module, batch: dict) -> TargetPrediction:
         return prediction(model, model(batch), batch)
 

@@ -1,5 +1,6 @@
-"""A study stopped mid-run (SIGTERM to `fltp experiment run` once its first run has checkpointed round 1) goes on
-from that round the next time: the run is resumed, not restarted, and its log ends like an uninterrupted one."""
+"""A study stopped mid-run (SIGTERM to `fltp experiment run --parallel 2` once its first run has checkpointed round 1)
+ends every process of its runs and goes on from that round the next time: the run is resumed, not restarted, and
+its log ends like an uninterrupted one."""
 
 from __future__ import annotations
 
@@ -30,24 +31,55 @@ def _checkpoint_round(work_dir: Path) -> int:
     return -1
 
 
+def _descendants(pid: int) -> list[int]:
+    """PIDs of every process below `pid` now."""
+    parents: dict[int, list[int]] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        parents.setdefault(int(fields[1]), []).append(int(stat.parent.name))
+    out, todo = [], [pid]
+    while todo:
+        children = parents.get(todo.pop(), [])
+        out += children
+        todo += children
+    return out
+
+
+def _alive(pid: int) -> bool:
+    """The process exists and is not a zombie."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
 def test_a_stopped_study_goes_on_from_the_last_completed_round(flower, tmp_path) -> None:
     study = get_study("smoke")
     root, work = tmp_path / "experiments", tmp_path / "work"
     first = jobs(study, "smoke", None, root)[0]
     first_work = job_work_dir(work, first, root)
     cmd = [str(FLTP), "experiment", "run", "smoke", "--size", "smoke", "--root", str(root), "--work", str(work),
-           "--no-report"]
+           "--no-report", "--parallel", "2"]  # both federated runs at once, each with its own SuperLink
     proc = subprocess.Popen(cmd, env=flower.env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         deadline = time.monotonic() + 600
         while _checkpoint_round(first_work) < 1 and time.monotonic() < deadline and proc.poll() is None:
             time.sleep(0.05)
         assert proc.poll() is None, "the study ended before its first run checkpointed round 1"
+        started = _descendants(proc.pid)  # flwr run, SuperLinks, simulation processes of both slots
         proc.send_signal(signal.SIGTERM)  # as `kill PID` or the end of a session would
         proc.wait(timeout=120)
     finally:
         if proc.poll() is None:
             proc.kill()
+    assert len(started) >= 4
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and [p for p in started if _alive(p)]:
+        time.sleep(0.5)
+    assert not [p for p in started if _alive(p)]  # the stop ended every process of both runs
     assert not first.log.exists() and _checkpoint_round(first_work) == 1  # stopped in its second (last) round
 
     said: list[str] = []
@@ -102,6 +134,7 @@ def test_a_stopped_centralized_cell_goes_on_from_its_last_epoch(flower, tmp_path
     finally:
         if proc.poll() is None:
             proc.kill()
+    assert torch.load(out / "last.pt", weights_only=False)["epoch"] == 0  # stopped in epoch 2 of 2
     first_row = (out / "metrics.csv").read_text().splitlines()[1]
     (work_dir / CODE_FILE).write_text(code_digest() + "\n")
     said: list[str] = []
