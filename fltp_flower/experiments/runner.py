@@ -472,6 +472,9 @@ def run_study(study: Study, size: str, seeds: list[int] | None, root: Path,
             if not futures or not wait(futures, timeout=2.0)[1]:
                 break
             rounds += 1
+        if own:  # what outlived the stops (a Ray worker slow to end under load): SIGKILL once it has had 10 s
+            for slot in slots:
+                stop_processes_with_home(slot.home, kill=True)
         if pool is not None:
             pool.shutdown(wait=True, cancel_futures=True)
         if scratch is not None:

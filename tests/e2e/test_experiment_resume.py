@@ -48,6 +48,16 @@ def _descendants(pid: int) -> list[int]:
     return out
 
 
+def _describe(pid: int) -> str:
+    """A process's command line and whether it has a FLWR_HOME, for a failure message."""
+    try:
+        cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")[:200]
+        home = [v for v in Path(f"/proc/{pid}/environ").read_bytes().split(b"\0") if v.startswith(b"FLWR_HOME=")]
+    except OSError:
+        return "(gone)"
+    return f"{cmd} {home}"
+
+
 def _alive(pid: int) -> bool:
     """The process exists and is not a zombie."""
     try:
@@ -79,7 +89,8 @@ def test_a_stopped_study_goes_on_from_the_last_completed_round(flower, tmp_path)
     deadline = time.monotonic() + 30
     while time.monotonic() < deadline and [p for p in started if _alive(p)]:
         time.sleep(0.5)
-    assert not [p for p in started if _alive(p)]  # the stop ended every process of both runs
+    left = {p: _describe(p) for p in started if _alive(p)}
+    assert not left  # the stop ended every process of both runs
     assert not first.log.exists() and _checkpoint_round(first_work) == 1  # stopped in its second (last) round
 
     said: list[str] = []
