@@ -175,7 +175,8 @@ def test_loss_query_runs_the_model_once_per_batch_with_the_two_pass_values(tiny_
             batch = family.collate(chunk)
             if name.startswith("hpnet"):  # the model's own target read-out, not the family's
                 loc, scale, prob = model.predict_target(batch)
-                y, valid = family.predict_target(model, batch).y, family.predict_target(model, batch).valid
+                target = family.predict_target(model, batch)
+                y, valid = target.y, target.valid
             else:
                 y_hat, pi = model(batch)
                 idx = batch["agent_index"]

@@ -153,6 +153,12 @@ def code_digest() -> str:
     return digest.hexdigest()
 
 
+def begun_with_this_code(work_dir: Path) -> bool:
+    """The job folder's `code.sha1` is this checkout's `code_digest()`."""
+    path = work_dir / CODE_FILE
+    return path.is_file() and path.read_text().strip() == code_digest()
+
+
 def full_run_config(job: Job, extra: Mapping[str, Any]) -> dict[str, Any]:
     """The run config the ServerApp sees: the app's defaults (RunConfig) under the job's keys and `extra`."""
     defaults = {f.name.replace("_", "-"): f.default for f in fields(RunConfig)}
@@ -170,8 +176,7 @@ def resumable_run(folder: Path, job: Job, extra: Mapping[str, Any]) -> tuple[str
     if not runs:
         return "none", None, "no earlier attempt"
     last = runs[-1]
-    code = (folder / CODE_FILE).read_text().strip() if (folder / CODE_FILE).is_file() else ""
-    if code != code_digest():
+    if not begun_with_this_code(folder):
         return "discard", None, f"{last}: begun with other code"
     problem = resume_problem(last, full_run_config(job, {**extra, "resume": str(last)}))
     if problem:
@@ -323,9 +328,8 @@ def _run_central_locked(job: Job, progress: Callable[[str], None], base_env: Map
 
     manifest = central_manifest(job)
     out = work_dir / "central"
-    code = (work_dir / CODE_FILE).read_text().strip() if (work_dir / CODE_FILE).is_file() else ""
     why = "" if (out / "last.pt").is_file() else "no checkpoint"
-    if not why and code != code_digest():
+    if not why and not begun_with_this_code(work_dir):
         why = "begun with other code"
     if not why:
         try:
