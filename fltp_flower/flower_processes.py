@@ -67,39 +67,85 @@ def own_local_superlink_env(ports: tuple[int, int] | None = None) -> dict[str, s
     return {"FLWR_LOCAL_SUPERLINK_HTTP_API_PORT": str(http), "FLWR_LOCAL_CONTROL_API_PORT": str(control)}
 
 
-def processes_with_home(flwr_home: str | Path) -> list[int]:
-    """PIDs (not this process) whose environment has FLWR_HOME=`flwr_home`: what runs under that home started."""
-    want = f"FLWR_HOME={flwr_home}".encode()
-    pids = []
-    for proc in Path("/proc").iterdir():
-        if not proc.name.isdigit() or int(proc.name) == os.getpid():
-            continue
+def _process_table() -> dict[int, tuple[int, int]]:
+    """PID -> (parent PID, start time in clock ticks) of every process now (start time tells a reused PID)."""
+    table = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
         try:
-            if want in (proc / "environ").read_bytes().split(b"\0"):
-                pids.append(int(proc.name))
+            fields = stat.read_text().rsplit(")", 1)[1].split()
         except OSError:
             continue
-    return pids
+        table[int(stat.parent.name)] = (int(fields[1]), int(fields[19]))
+    return table
 
 
-def stop_processes_with_home(flwr_home: str | Path, timeout_s: float = 10.0, kill: bool = False) -> list[int]:
-    """SIGTERM every process of `flwr_home` (e.g. the local SuperLink `flwr run` left running); wait up to
-    `timeout_s` for them to end; with `kill`, SIGKILL those still there then. Returns the PIDs signalled."""
-    pids = processes_with_home(flwr_home)
-    for pid in pids:
+def processes_with_home(flwr_home: str | Path) -> list[int]:
+    """PIDs whose environment has FLWR_HOME=`flwr_home`, and their descendants (Ray's processes can hide their
+    environment: setproctitle may overwrite it), this process and its ancestors not: what runs under that home."""
+    want = f"FLWR_HOME={flwr_home}".encode()
+    table = _process_table()
+    mine, pid = set(), os.getpid()
+    while pid in table and pid not in mine:  # this process and its ancestors
+        mine.add(pid)
+        pid = table[pid][0]
+    roots = []
+    for pid in table:
+        if pid in mine:
+            continue
+        try:
+            if want in Path(f"/proc/{pid}/environ").read_bytes().split(b"\0"):
+                roots.append(pid)
+        except OSError:
+            continue
+    children: dict[int, list[int]] = {}
+    for pid, (parent, _) in table.items():
+        children.setdefault(parent, []).append(pid)
+    found, todo = set(roots), list(roots)
+    while todo:
+        for child in children.get(todo.pop(), []):
+            if child not in found and child not in mine:
+                found.add(child)
+                todo.append(child)
+    return sorted(pid for pid in found if not _is_zombie(pid))
+
+
+def stop_processes_with_home(flwr_home: str | Path, timeout_s: float = 10.0, kill: bool = False,
+                             tracked: dict[int, int] | None = None) -> list[int]:
+    """SIGTERM every process of `flwr_home` (e.g. the local SuperLink `flwr run` left running) and of `tracked`
+    (PID -> start time, found by earlier calls; updated: orphans are stopped too); wait up to `timeout_s` for them
+    to end; with `kill`, SIGKILL those still there then. Returns the PIDs signalled."""
+    tracked = {} if tracked is None else tracked
+    table = _process_table()
+    tracked.update({pid: table[pid][1] for pid in processes_with_home(flwr_home) if pid in table})
+
+    def left() -> list[int]:
+        now = _process_table()
+        return sorted(pid for pid, start in tracked.items() if now.get(pid, (0, -2))[1] == start
+                      and not _is_zombie(pid))
+
+    signalled = left()
+    for pid in signalled:
         try:
             os.kill(pid, signal.SIGTERM)
         except ProcessLookupError:
             pass
     deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline and processes_with_home(flwr_home):
+    while time.monotonic() < deadline and left():
         time.sleep(0.2)
-    for pid in processes_with_home(flwr_home) if kill else []:
+    for pid in left() if kill else []:
         try:
             os.kill(pid, signal.SIGKILL)
         except ProcessLookupError:
             pass
-    return pids
+    return signalled
+
+
+def _is_zombie(pid: int) -> bool:
+    """The process has ended and waits for its parent to collect it (or is gone)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] in ("Z", "X")
+    except OSError:
+        return True
 
 
 def flower_env(flwr_home: str | Path, base: Mapping[str, str] | None = None, own_superlink: bool = True,

@@ -2,13 +2,22 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
 
-from fltp_flower.flower_processes import QUIET_FLOWER_ENV, flower_env, run_simulation, simulation_command
+from fltp_flower.flower_processes import (
+    QUIET_FLOWER_ENV,
+    flower_env,
+    processes_with_home,
+    run_simulation,
+    simulation_command,
+    stop_processes_with_home,
+)
 
 
 def test_flower_env_is_quiet_isolated_and_on_free_ports(tmp_path: Path) -> None:
@@ -45,3 +54,44 @@ def test_run_simulation_fails_clearly_without_a_finished_run(tmp_path: Path) -> 
     new = tmp_path / "out" / "zz-new"
     writes = f"import pathlib; p = pathlib.Path({str(new)!r}); p.mkdir(); (p / 'final_model.pt').write_bytes(b'y')"
     assert run_simulation([sys.executable, "-c", writes], env, tmp_path / "out") == new
+
+
+def _wait_for(test, timeout_s: float = 10.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not test() and time.monotonic() < deadline:
+        time.sleep(0.05)
+
+
+def test_a_homes_processes_include_children_that_hide_their_environment_and_orphans_are_stopped(tmp_path) -> None:
+    """A child without FLWR_HOME in its environment (as a Ray worker whose setproctitle overwrote it) belongs to
+    the home of its parent; once orphaned (its parent ended, it ignored SIGTERM) a later stop given what the first
+    found still ends it."""
+    home = tmp_path / "home"
+    child_pid = tmp_path / "child.pid"
+    # the parent (FLWR_HOME set) starts a child without it that ignores SIGTERM
+    script = f"env -u FLWR_HOME sh -c 'trap \"\" TERM; echo $$ > {child_pid}; exec sleep 300' & wait"
+    parent = subprocess.Popen(["sh", "-c", script], env={**os.environ, "FLWR_HOME": str(home)})
+    child = -1
+    try:
+        _wait_for(lambda: child_pid.exists() and child_pid.read_text().strip())
+        child = int(child_pid.read_text())
+        _wait_for(lambda: child in processes_with_home(home))
+        assert b"FLWR_HOME=" not in Path(f"/proc/{child}/environ").read_bytes()
+        assert {parent.pid, child} <= set(processes_with_home(home))
+        assert processes_with_home(tmp_path / "other") == []
+        seen: dict[int, int] = {}
+        assert set(stop_processes_with_home(home, timeout_s=0.5, tracked=seen)) >= {parent.pid, child}
+        parent.wait(timeout=10)  # the parent ended; the child lives on, orphaned, beyond the home's reach
+        assert child not in processes_with_home(home) and Path(f"/proc/{child}").exists()
+        stop_processes_with_home(home, timeout_s=0.5, kill=True, tracked=seen)
+        _wait_for(lambda: not Path(f"/proc/{child}").exists() or
+                  Path(f"/proc/{child}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z")
+        stat = Path(f"/proc/{child}/stat")
+        assert not stat.exists() or stat.read_text().rsplit(")", 1)[1].split()[0] == "Z"
+    finally:
+        for pid in (parent.pid, child):
+            try:
+                os.kill(pid, 9) if pid > 0 else None
+            except ProcessLookupError:
+                pass
+        parent.wait(timeout=10)

@@ -469,16 +469,17 @@ def run_study(study: Study, size: str, seeds: list[int] | None, root: Path,
     finally:
         stopping.set()
         rounds = 0
+        seen: dict[int, int] = {}  # PID -> start time of every process a stop found: stopped again if orphaned
         while True:  # until no worker is left: one may start a process just after a stop, so stop again
             if own:
                 for slot in slots:
-                    stop_processes_with_home(slot.home, kill=rounds > 0)
+                    stop_processes_with_home(slot.home, kill=rounds > 0, tracked=seen)
             if not futures or not wait(futures, timeout=2.0)[1]:
                 break
             rounds += 1
         if own:  # what outlived the stops (a Ray worker slow to end under load): SIGKILL once it has had 10 s
             for slot in slots:
-                stop_processes_with_home(slot.home, kill=True)
+                stop_processes_with_home(slot.home, kill=True, tracked=seen)
         if pool is not None:
             pool.shutdown(wait=True, cancel_futures=True)
         if scratch is not None:
