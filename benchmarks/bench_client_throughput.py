@@ -92,6 +92,8 @@ def main() -> None:
     corpus = open_corpus(args.data)
     meta = metadata(corpus)
     ids = meta[meta["split"] == "train"]["seq_id"].tolist()[: args.scenes]
+    if not ids:
+        ap.error(f"--scenes {args.scenes} selects no training scene of {args.data}")
     print(f"{args.data}: {len(ids)} training scenes, {args.threads} thread(s), best of {args.reps}")
     print(f"{'model':<12}{'job':<24}{'batch':>6}{'scenes/s (CPU)':>16}{'scenes/s (wall)':>17}")
     for name in args.models.split(","):
