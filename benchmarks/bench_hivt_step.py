@@ -7,6 +7,7 @@ The batch follows the HiVT batch contract (reference/hivt-hpnet-data.md ยง1.5, ย
     python benchmarks/bench_hivt_step.py --threads 1 --steps 5            # hivt-64 and hivt-128
     python benchmarks/bench_hivt_step.py --models hivt-64 --save-batch /tmp/hivt_batch.pt
     python benchmarks/bench_hivt_step.py --retain-memory    # glibc malloc keeps freed memory (~10 % faster)
+    python benchmarks/bench_hivt_step.py --models hivt-64 --steps 3 --compile   # eager beside torch.compile
 
 Prints, per model, median and min wall seconds per step and median process CPU seconds per step.
 
@@ -158,8 +159,14 @@ def make_synthetic_batch(
     return batch
 
 
-def time_training_steps(name: str, batch: dict, steps: int, seed: int = 0) -> dict[str, float]:
-    """Median/min wall and median process-CPU seconds of `steps` training steps (after one warm-up step)."""
+def time_training_steps(
+    name: str, batch: dict, steps: int, seed: int = 0, compiled: bool = False
+) -> dict[str, float]:
+    """Median/min wall and median process-CPU seconds of `steps` training steps (after one warm-up step).
+
+    `compiled`: the same model (same seed, so the same weights) through `torch.compile(dynamic=True)`; the
+    warm-up step's wall time (`first_wall`) then includes compilation. `y_hat0` [F, N, 30, 2]: the first outputs.
+    """
     from fltp_flower.models.hivt import HiVT, targets_in_agent_frame
     from fltp_flower.models.losses import hivt_loss
     from fltp_flower.models.optim import decay_groups
@@ -167,12 +174,15 @@ def time_training_steps(name: str, batch: dict, steps: int, seed: int = 0) -> di
     torch.manual_seed(seed)
     model = HiVT.from_preset(name).train()
     optimizer = torch.optim.AdamW(decay_groups(model, 1e-4), lr=5e-4)
+    forward = torch.compile(model, dynamic=True) if compiled else model
     y_agent = targets_in_agent_frame(batch)
     reg_mask = ~batch["padding_mask"][:, HIST:]
-    walls, cpus, losses = [], [], []
+    walls, cpus, losses, first = [], [], [], None
     for _ in range(steps + 1):
         w0, c0 = time.perf_counter(), time.process_time()
-        y_hat, pi = model(batch)
+        y_hat, pi = forward(batch)
+        if first is None:
+            first = y_hat.detach().clone()
         loss = hivt_loss(y_hat, pi, y_agent, reg_mask)[0]
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -180,8 +190,10 @@ def time_training_steps(name: str, batch: dict, steps: int, seed: int = 0) -> di
         walls.append(time.perf_counter() - w0)
         cpus.append(time.process_time() - c0)
         losses.append(loss.item())
-    walls, cpus = walls[1:], cpus[1:]
+    first_wall, walls, cpus = walls[0], walls[1:], cpus[1:]
     return {
+        "first_wall": first_wall,
+        "y_hat0": first,
         "params": sum(p.numel() for p in model.parameters()),
         "wall_median": statistics.median(walls),
         "wall_min": min(walls),
@@ -200,6 +212,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--save-batch", default=None, help="torch.save the batch dict to this path")
     parser.add_argument("--retain-memory", action="store_true", help="glibc malloc tuning (ops.retain_freed_memory)")
+    parser.add_argument("--compile", action="store_true", help="also time torch.compile(dynamic=True), side by side")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     if args.retain_memory:
@@ -220,6 +233,13 @@ def main() -> None:
             f"{name}: {r['params']:,} params  wall/step median {r['wall_median']:.3f} s (min {r['wall_min']:.3f})"
             f"  CPU/step median {r['cpu_median']:.3f} s  loss {r['loss_first']:.3f} -> {r['loss_last']:.3f}"
         )
+        if args.compile:
+            c = time_training_steps(name, batch, args.steps, args.seed, compiled=True)
+            print(
+                f"{name} compiled: first step (with compilation) {c['first_wall']:.1f} s wall; "
+                f"CPU/step median {c['cpu_median']:.3f} s ({r['cpu_median'] / c['cpu_median']:.2f}x eager); "
+                f"first outputs max |dy| {(c['y_hat0'] - r['y_hat0']).abs().max().item():.2e}"
+            )
 
 
 if __name__ == "__main__":
