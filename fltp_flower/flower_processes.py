@@ -68,22 +68,28 @@ def own_local_superlink_env(ports: tuple[int, int] | None = None) -> dict[str, s
 
 
 def _process_table() -> dict[int, tuple[int, int]]:
-    """PID -> (parent PID, start time in clock ticks) of every process now (start time tells a reused PID)."""
+    """PID -> (parent PID, start time in clock ticks) of every live process now; zombies (ended, not yet
+    collected by their parent) are left out. The start time tells a reused PID."""
     table = {}
     for stat in Path("/proc").glob("[0-9]*/stat"):
         try:
             fields = stat.read_text().rsplit(")", 1)[1].split()
         except OSError:
             continue
-        table[int(stat.parent.name)] = (int(fields[1]), int(fields[19]))
+        if fields[0] not in ("Z", "X"):
+            table[int(stat.parent.name)] = (int(fields[1]), int(fields[19]))
     return table
 
 
 def processes_with_home(flwr_home: str | Path) -> list[int]:
     """PIDs whose environment has FLWR_HOME=`flwr_home`, and their descendants (Ray's processes can hide their
     environment: setproctitle may overwrite it), this process and its ancestors not: what runs under that home."""
+    return sorted(_home_processes(flwr_home, _process_table()))
+
+
+def _home_processes(flwr_home: str | Path, table: dict[int, tuple[int, int]]) -> set[int]:
+    """`processes_with_home` on the process table `table` (from `_process_table`)."""
     want = f"FLWR_HOME={flwr_home}".encode()
-    table = _process_table()
     mine, pid = set(), os.getpid()
     while pid in table and pid not in mine:  # this process and its ancestors
         mine.add(pid)
@@ -106,7 +112,7 @@ def processes_with_home(flwr_home: str | Path) -> list[int]:
             if child not in found and child not in mine:
                 found.add(child)
                 todo.append(child)
-    return sorted(pid for pid in found if not _is_zombie(pid))
+    return found
 
 
 def stop_processes_with_home(flwr_home: str | Path, timeout_s: float = 10.0, kill: bool = False,
@@ -116,12 +122,11 @@ def stop_processes_with_home(flwr_home: str | Path, timeout_s: float = 10.0, kil
     to end; with `kill`, SIGKILL those still there then. Returns the PIDs signalled."""
     tracked = {} if tracked is None else tracked
     table = _process_table()
-    tracked.update({pid: table[pid][1] for pid in processes_with_home(flwr_home) if pid in table})
+    tracked.update({pid: table[pid][1] for pid in _home_processes(flwr_home, table)})
 
     def left() -> list[int]:
         now = _process_table()
-        return sorted(pid for pid, start in tracked.items() if now.get(pid, (0, -2))[1] == start
-                      and not _is_zombie(pid))
+        return sorted(pid for pid, start in tracked.items() if pid in now and now[pid][1] == start)
 
     signalled = left()
     for pid in signalled:
@@ -138,14 +143,6 @@ def stop_processes_with_home(flwr_home: str | Path, timeout_s: float = 10.0, kil
         except ProcessLookupError:
             pass
     return signalled
-
-
-def _is_zombie(pid: int) -> bool:
-    """The process has ended and waits for its parent to collect it (or is gone)."""
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] in ("Z", "X")
-    except OSError:
-        return True
 
 
 def flower_env(flwr_home: str | Path, base: Mapping[str, str] | None = None, own_superlink: bool = True,
