@@ -6,6 +6,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from typer.testing import CliRunner
+
+from fltp_flower.cli import app
 from fltp_flower.experiments.runner import jobs, ray_cpus, run_study, same_run_elsewhere
 from fltp_flower.experiments.studies import STUDIES, Study
 from fltp_flower.recording.mcap_log import RoundLog
@@ -66,3 +69,31 @@ def test_ray_is_told_of_enough_cpus_for_all_selected_clients_to_train_at_once(tm
     assert ray_cpus(job.cell, cores=16) == 16
     federation = job.command()[job.command().index("--federation-config") + 1]
     assert federation == f"num-supernodes=10 client-resources-num-cpus=1 init-args-num-cpus={ray_cpus(job.cell)}"
+
+
+def test_cells_runs_only_the_named_cells_and_an_unknown_name_is_refused(tmp_path: Path) -> None:
+    root = tmp_path / "experiments"
+    source = jobs(STUDIES["fl-vs-local"], "small", [1, 2], root)[0]  # FLTP, seed 1: reused below
+    source.log.parent.mkdir(parents=True)
+    _finished_log(source.log, source.cell.run_config(1), source.cell.clients, source.cell.length)
+    mini = Study("mini", "", lambda size: [("random", {"strategy": "fltp"}), ("dr", {"strategy": "fltp-dr"})],
+                 "random")
+    assert [(j.cell.name, j.seed) for j in jobs(mini, "small", [1, 2], root, ["dr"])] == [("dr", 1), ("dr", 2)]
+    said: list[str] = []
+
+    def echo(line: str) -> None:  # the first line counts the runs: stop before any training if "dr" is among them
+        said.append(line)
+        assert said[0] == "[experiment] mini (small): 1 runs, 0 already done"
+
+    done = run_study(mini, "small", [1], root, echo=echo, cells=["random"])
+    assert [j.cell.name for j in done] == ["random"] and done[0].log.exists()
+    assert not (root / "mini" / "small" / "dr").exists()
+    try:
+        jobs(mini, "small", [1], root, ["dr", "nope"])
+    except ValueError as exc:
+        assert "no cell nope" in str(exc) and "its cells: random, dr" in str(exc)
+    else:
+        raise AssertionError("an unknown cell was accepted")
+
+    result = CliRunner().invoke(app, ["experiment", "run", "nu", "--cells", "nu-1,nu-9", "--root", str(root)])
+    assert result.exit_code == 2 and "no cell nu-9" in result.output and not (root / "nu").exists()

@@ -1,4 +1,4 @@
-"""`fltp experiment list | run STUDY | report STUDY` (--size small|paper, --seeds 1,2,3, --root DIR)."""
+"""`fltp experiment list | run STUDY | report STUDY` (--size small|paper, --seeds 1,2,3, --root DIR; run: --cells)."""
 
 from __future__ import annotations
 
@@ -26,6 +26,11 @@ def _seeds(text: str | None) -> list[int] | None:
         return [int(s) for s in text.split(",") if s.strip()]
     except ValueError:
         raise typer.BadParameter(f"--seeds takes comma-separated integers, got {text!r}") from None
+
+
+def _names(text: str | None) -> list[str] | None:
+    names = [n.strip() for n in (text or "").split(",") if n.strip()]
+    return names or None
 
 
 def _study(name: str, size: str):
@@ -73,17 +78,23 @@ def run_cmd(study: str, size: str = "small", seeds: str | None = SEEDS_OPTION,
                                       "stopped study goes on from the last completed round; default "
                                       "$FLTP_RUNS_HOME/experiments (~/fltp-runs/experiments)"),
             parallel: int = typer.Option(1, min=1, help="runs at once, each with a Flower SuperLink of its own (same "
-                                         "results; worth it where one run leaves cores idle)")) -> None:
+                                         "results; worth it where one run leaves cores idle)"),
+            cells: str | None = typer.Option(None, help="only these cells, comma-separated, as `fltp experiment list` "
+                                             "names them (the report still covers the whole study)")) -> None:
     """Run the study's missing cells x seeds (finished ones, by config hash, are skipped), then its report."""
     from fltp_flower.experiments.results import write_report
-    from fltp_flower.experiments.runner import run_study
+    from fltp_flower.experiments.runner import jobs, run_study
 
     s = _study(study, size)
+    try:
+        jobs(s, size, _seeds(seeds), root, _names(cells))
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--cells") from None
     # `kill PID` (SIGTERM) ends the study like Ctrl-C: its SuperLink stopped, the run in progress kept in `work`
     signal.signal(signal.SIGTERM, _exit_on_sigterm)
     try:
         run_study(s, size, _seeds(seeds), root, echo=lambda m: typer.echo(m), keep_models=keep_models,
-                  work=work or runs_home() / "experiments", parallel=parallel)
+                  work=work or runs_home() / "experiments", parallel=parallel, cells=_names(cells))
     except RuntimeError as exc:
         typer.echo(f"[experiment] stopped: {exc}", err=True)
         raise typer.Exit(1) from None

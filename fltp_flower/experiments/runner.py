@@ -79,13 +79,22 @@ def ray_cpus(cell: Cell, cores: int | None = None) -> int:
     return max(cores or os.cpu_count() or 1, k1)
 
 
-def jobs(study: Study, size: str, seeds: list[int] | None, root: Path) -> list[Job]:
+def jobs(study: Study, size: str, seeds: list[int] | None, root: Path,
+         cells: list[str] | None = None) -> list[Job]:
     """Every (cell, seed) of the study at `size`, in run order (seed-major, so a partial study has whole
-    seeds of every method)."""
+    seeds of every method); with `cells`, only those cells (names as `fltp experiment list` prints them; an
+    unknown name raises ValueError)."""
     chosen = list(seeds) if seeds else list(study.seeds.get(size, (0,)))
+    grid = study.cells(size)
+    if cells:
+        unknown = sorted(set(cells) - {c.name for c in grid})
+        if unknown:
+            raise ValueError(f"study {study.name!r} ({size}) has no cell {', '.join(unknown)}; "
+                             f"its cells: {', '.join(c.name for c in grid)}")
+        grid = [c for c in grid if c.name in cells]
     folder = root / study.name / size
     return [Job(cell, s, folder / cell.name / f"seed{s}-{cell.key(s)}.{'csv' if cell.central else 'mcap'}")
-            for s in chosen for cell in study.cells(size)]
+            for s in chosen for cell in grid]
 
 
 def is_finished(log: Path, rounds: int) -> bool:
@@ -370,7 +379,7 @@ def run_study(study: Study, size: str, seeds: list[int] | None, root: Path,
               echo: Callable[[str], None] = print, timeout_s: float = 6 * 3600,
               flwr_home: Path | None = None, runs: Path | None = None,
               base_env: Mapping[str, str] | None = None, keep_models: Path | None = None,
-              work: Path | None = None, parallel: int = 1) -> list[Job]:
+              work: Path | None = None, parallel: int = 1, cells: list[str] | None = None) -> list[Job]:
     """Run the jobs whose logs are missing (or torn); returns every job of the study. Without `flwr_home`
     the study gets a Flower home of its own, and the local SuperLink it starts (on free ports) is stopped at the
     end (by PID); with one (and its SuperLink's `runs` folder) that SuperLink is used and left running. With
@@ -379,10 +388,10 @@ def run_study(study: Study, size: str, seeds: list[int] | None, root: Path,
     mid-run goes on from the run's last completed round next time (without: a scratch folder, lost at the end).
     `parallel` > 1 runs that many jobs at once, each in a Flower home (and SuperLink) of its own (so not with
     `flwr_home`); results are the same as one at a time. A failure or a stop ends every run in progress (each goes
-    on from its last completed round next time) and raises."""
+    on from its last completed round next time) and raises. `cells` runs only those cells (`jobs`)."""
     if parallel < 1 or (parallel > 1 and flwr_home is not None):
         raise ValueError(f"parallel={parallel}: at least 1, and above 1 only with Flower homes of the study's own")
-    todo = jobs(study, size, seeds, root)
+    todo = jobs(study, size, seeds, root, cells)
     left = [j for j in todo if not is_finished(j.log, j.cell.length)]
     echo(f"[experiment] {study.name} ({size}): {len(todo)} runs, {len(todo) - len(left)} already done")
     for job in list(left):
