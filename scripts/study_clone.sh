@@ -12,7 +12,7 @@
 # in progress. Logs: experiments/<study>/<size>/<cell>/seed<k>-<key>.{mcap,csv}; a log appears only once its
 # run finished (written atomically), so `sync` can run at any time.
 # Environment: SIZE (default small), KEEP_MODELS=DIR (keep each final model there), PARALLEL=N (runs at once,
-# `fltp experiment run --parallel`), VENV (default .venv here).
+# `fltp experiment run --parallel`), CELLS=a,b (only these cells: `--cells`, for one study), VENV (default .venv here).
 set -euo pipefail
 cmd=${1:?start|sync|stop}; clone=$(realpath -m "${2:?CLONE folder}"); shift 2
 main=$(cd "$(dirname "$0")/.." && pwd)
@@ -31,8 +31,8 @@ start)
   cd "$clone"
   export PYTHONPATH="$clone" FLWR_TELEMETRY_ENABLED=0 FLWR_DISABLE_UPDATE_CHECK=1 \
     FLWR_DISABLE_RUNTIME_DEPENDENCY_INSTALLATION=1 RAY_ACCEL_ENV_VAR_OVERRIDE_ON_ZERO=0 PATH="$venv/bin:$PATH"
-  keep=${KEEP_MODELS:+--keep-models $KEEP_MODELS}
-  nohup sh -c "for s in $studies; do fltp experiment run \$s --size ${SIZE:-small} --parallel ${PARALLEL:-1} $keep || exit 1; done" \
+  keep=${KEEP_MODELS:+--keep-models $KEEP_MODELS}; only=${CELLS:+--cells $CELLS}
+  nohup sh -c "for s in $studies; do fltp experiment run \$s --size ${SIZE:-small} --parallel ${PARALLEL:-1} $keep $only || exit 1; done" \
     > "$clone.log" 2>&1 &
   echo $! > "$pidfile"
   echo "started PID $(cat "$pidfile") in $clone (log $clone.log): $studies"
