@@ -166,27 +166,29 @@ def delta_text(diff: np.ndarray) -> str:
     return f"{mean:+.3f} [{lo:+.3f}, {hi:+.3f}]" + (" *" if lo > 0 or hi < 0 else "")
 
 
+def pair_table(final: pd.DataFrame, pairs: list[tuple[str, str]]) -> pd.DataFrame:
+    """Per (cell, other) with a common seed: the paired differences cell − other of minADE and minFDE over the
+    seeds both have (`delta_text`)."""
+    out = []
+    for cell, other in pairs:
+        a, b = paired_runs(final, cell, other)
+        if a.empty:
+            continue
+        row: dict[str, object] = {"cell": cell, "against": other, "seeds": len(a)}
+        for m in ("minADE", "minFDE"):
+            row[f"Δ{m}"] = delta_text(a[m].to_numpy() - b[m].to_numpy())
+        out.append(row)
+    return pd.DataFrame(out)
+
+
 def contender_table(final: pd.DataFrame, contender: str, order: list[str]) -> pd.DataFrame:
     """Paired differences (minADE, minFDE) of each `contender` cell ("<contender>/<group>" or "<contender>")
     against every other cell of the same group (same part after "/"), over the seeds both have: the test of a
     claim that the contender is best, against each alternative rather than the reference alone."""
-    out = []
-    for cell in order:
-        method, _, group = cell.partition("/")
-        mine = final[final["cell"] == cell].set_index("seed")
-        if method != contender or mine.empty:
-            continue
-        for other in order:
-            if other == cell or other.partition("/")[2] != group:
-                continue
-            a, b = paired_runs(final, cell, other)
-            if a.empty:
-                continue
-            row: dict[str, object] = {"cell": cell, "against": other, "seeds": len(a)}
-            for m in ("minADE", "minFDE"):
-                row[f"Δ{m}"] = delta_text(a[m].to_numpy() - b[m].to_numpy())
-            out.append(row)
-    return pd.DataFrame(out)
+    have = set(final["cell"])
+    pairs = [(cell, other) for cell in order if cell.partition("/")[0] == contender and cell in have
+             for other in order if other != cell and other.partition("/")[2] == cell.partition("/")[2]]
+    return pair_table(final, pairs)
 
 
 def _markdown(df: pd.DataFrame) -> str:
@@ -251,6 +253,15 @@ def _contender_section(study: Study, final: pd.DataFrame, order: list[str]) -> l
             _markdown(table), ""]
 
 
+def _pairs_section(study: Study, final: pd.DataFrame) -> list[str]:
+    """The report's lines on the study's own paired comparisons (`Study.pairs`; none without)."""
+    table = pair_table(final, list(study.pairs))
+    if table.empty:
+        return []
+    return [("The study's own paired comparisons (cell − against, over the seeds both have; 95 % paired-t "
+             "interval, `*` where it excludes 0):"), "", _markdown(table), ""]
+
+
 def write_report(study: Study, size: str, seeds: list[int] | None, root: Path) -> Path:
     """results.csv, results.md and figures (curves.png, selection-<cell>.png) in `<root>/<study>/<size>/`,
     rebuilt from the round logs alone. Returns the results.md path."""
@@ -292,6 +303,7 @@ def write_report(study: Study, size: str, seeds: list[int] | None, root: Path) -
          "and initial model) with a 95 % paired-t interval, `*` where it excludes 0. CV = constant velocity on "
          "the same validation scenes."), "",
         _markdown(table), "", *_stratum_section(study, final, order), *_contender_section(study, final, order),
+        *_pairs_section(study, final),
         *_paper_section(study, size, final, order),
         "Figures: " + ", ".join(f"[{f}]({f})" for f in figures), "",
         f"Rebuilt by `fltp experiment report {study.name} --size {size}` from the round logs in this folder.", "",

@@ -69,7 +69,7 @@ class Study:
     """`grid(size)` -> (cell name, overrides) pairs. Paired differences are taken to the `reference` cell
     of the same group: for cell "<method>/<group>" the cell "<reference>/<group>" when there is one, else
     "<reference>". `contender`: the method a claim says is best (e.g. "fltp-dr"); the report also pairs it
-    with every other method of its group."""
+    with every other method of its group. `pairs`: further (cell, against) paired differences a claim rests on."""
 
     name: str
     description: str
@@ -79,6 +79,7 @@ class Study:
     seeds: dict[str, tuple[int, ...]] = field(default_factory=lambda: {"small": (1, 2), "paper": (1, 2, 3)})
     contender: str = ""
     by_stratum: bool = False  # the report also tabulates each cell's final metrics per validation stratum E / M / H
+    pairs: tuple[tuple[str, str], ...] = ()
 
     def reference_of(self, cell: str, names: list[str]) -> str:
         """The cell `cell` is compared with (see the class docstring)."""
@@ -180,7 +181,8 @@ STUDIES: dict[str, Study] = {s.name: s for s in (
     Study("complexity-grid", "training complexity E / M / H / mixed, validated per stratum (paper Fig. "
           "'complexity analysis')", _complexity_grid, "train-mixed", by_stratum=True),
     Study("beyond", "Power-of-Choice, Oort, FLTP-DR-prob with and without Hájek weighting, FLTP-DR with "
-          "reused losses, against Random and FLTP-DR", _beyond, "random", contender="fltp-dr"),
+          "reused losses, against Random and FLTP-DR", _beyond, "random", contender="fltp-dr",
+          pairs=(("fltp-dr-prob-hajek", "fltp-dr-prob"), ("fltp-dr-stale2", "fltp-dr"))),
     Study("smoke", "two federated cells of two rounds and a one-epoch centralized cell on synthetic:tiny (the "
           "CI end-to-end test)", _smoke, "random",
           sizes=("smoke",), seeds={"smoke": (0,)}),

@@ -13,6 +13,7 @@ from fltp_flower.experiments.results import (
     contender_table,
     delta_text,
     final_rows,
+    pair_table,
     paired_interval,
     paper_table,
     stratum_table,
@@ -100,6 +101,21 @@ def test_contender_is_paired_with_every_other_method_of_its_group_only() -> None
     assert not got.loc["random/a1", "ΔminADE"].endswith("*") and got.loc["loss/a1", "seeds"] == 2
     assert contender_table(pd.DataFrame(rows), "nobody", order).empty
     assert delta_text(np.array([])) == "no common seed"
+
+
+def test_a_studys_own_pairs_name_its_cells_and_are_paired_over_common_seeds() -> None:
+    for study in STUDIES.values():
+        names = {c.name for size in study.sizes for c in study.cells(size)}
+        assert {n for pair in study.pairs for n in pair} <= names, study.name
+    assert ("fltp-dr-prob-hajek", "fltp-dr-prob") in get_study("beyond").pairs
+    rows = [{"cell": c, "seed": s, "round": 4, "minADE": v + s, "minFDE": 2 * v + s}
+            for s in (1, 2, 3) for c, v in (("hajek", 2.0 + 0.01 * s * s), ("prob", 2.5))
+            if not (c == "hajek" and s == 3)]  # seed 3 of one side missing: paired over seeds 1 and 2
+    table = pair_table(pd.DataFrame(rows), [("hajek", "prob"), ("prob", "absent")])
+    assert list(zip(table["cell"], table["against"], table["seeds"])) == [("hajek", "prob", 2)]
+    mean, lo, hi = paired_interval(np.array([-0.49, -0.46]))
+    assert table["ΔminADE"][0] == f"{mean:+.3f} [{lo:+.3f}, {hi:+.3f}] *"  # the interval excludes 0
+    assert table["ΔminFDE"][0].startswith("-0.950 [")
 
 
 def test_paper_rows_cover_every_cell_of_the_studies_the_paper_reports() -> None:
