@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
 from typer.testing import CliRunner
 
 from fltp_flower.cli import app
@@ -88,12 +89,8 @@ def test_cells_runs_only_the_named_cells_and_an_unknown_name_is_refused(tmp_path
     done = run_study(mini, "small", [1], root, echo=echo, cells=["random"])
     assert [j.cell.name for j in done] == ["random"] and done[0].log.exists()
     assert not (root / "mini" / "small" / "dr").exists()
-    try:
+    with pytest.raises(ValueError, match="no cell nope.*its cells: random, dr"):
         jobs(mini, "small", [1], root, ["dr", "nope"])
-    except ValueError as exc:
-        assert "no cell nope" in str(exc) and "its cells: random, dr" in str(exc)
-    else:
-        raise AssertionError("an unknown cell was accepted")
 
     result = CliRunner().invoke(app, ["experiment", "run", "nu", "--cells", "nu-1,nu-9", "--root", str(root)])
     assert result.exit_code == 2 and "no cell nu-9" in result.output and not (root / "nu").exists()

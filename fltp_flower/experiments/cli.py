@@ -85,16 +85,16 @@ def run_cmd(study: str, size: str = "small", seeds: str | None = SEEDS_OPTION,
     from fltp_flower.experiments.results import write_report
     from fltp_flower.experiments.runner import jobs, run_study
 
-    s = _study(study, size)
+    s, chosen, only = _study(study, size), _seeds(seeds), _names(cells)
     try:
-        jobs(s, size, _seeds(seeds), root, _names(cells))
+        jobs(s, size, chosen, root, only)
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--cells") from None
     # `kill PID` (SIGTERM) ends the study like Ctrl-C: its SuperLink stopped, the run in progress kept in `work`
     signal.signal(signal.SIGTERM, _exit_on_sigterm)
     try:
-        run_study(s, size, _seeds(seeds), root, echo=lambda m: typer.echo(m), keep_models=keep_models,
-                  work=work or runs_home() / "experiments", parallel=parallel, cells=_names(cells))
+        run_study(s, size, chosen, root, echo=lambda m: typer.echo(m), keep_models=keep_models,
+                  work=work or runs_home() / "experiments", parallel=parallel, cells=only)
     except RuntimeError as exc:
         typer.echo(f"[experiment] stopped: {exc}", err=True)
         raise typer.Exit(1) from None
