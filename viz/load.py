@@ -52,7 +52,9 @@ class RunData:
 
     eval: one row per evaluated round: round + one column per metric ("minADE", "minADE/E", ...).
     train: round, id, loss, num_examples, duration_s.  selection: round, id, rule.
-    clients: id, num_examples, kappa_mean, city.  config: the /fl/run config (kebab-case keys)."""
+    clients: id, num_examples, kappa_mean, city.  config: the /fl/run config (kebab-case keys).
+    timing: one row per round with a timing record: round, queries (clients asked for values that round),
+    and each logged phase in seconds ("query_s", "train_s", ...; NaN where a round did not log it)."""
 
     name: str
     paths: RunPaths
@@ -63,6 +65,7 @@ class RunData:
     train: pd.DataFrame
     selection: pd.DataFrame
     clients: pd.DataFrame
+    timing: pd.DataFrame
 
     @property
     def strategy(self) -> str:
@@ -131,6 +134,12 @@ def load_run(run: str | Path) -> RunData:
                 "kappa_mean": float(c["kappa_mean"]),
                 "city": str(c.get("city", "")),
             }
+    queries = {int(m["round"]): len(m.get("queried", [])) for m in log.get("/fl/round/candidates", [])}
+    timing = [
+        {"round": int(m["round"]), "queries": queries.get(int(m["round"]), 0),
+         **{k: float(v) for k, v in m.items() if k != "round"}}
+        for m in log.get("/fl/round/timing", [])
+    ]
     eval_df = (
         (pd.DataFrame(evals) if evals else _frame([], ["round"]))
         .drop_duplicates("round", keep="last")
@@ -147,6 +156,8 @@ def load_run(run: str | Path) -> RunData:
         _frame(train, ["round", "id", "loss", "num_examples", "duration_s"]),
         _frame(selection, ["round", "id", "rule"]),
         _frame(sorted(clients.values(), key=lambda c: c["id"]), ["id", "num_examples", "kappa_mean", "city"]),
+        (pd.DataFrame(timing) if timing else _frame([], ["round", "queries"]))
+        .drop_duplicates("round", keep="last").sort_values("round").reset_index(drop=True),
     )
 
 

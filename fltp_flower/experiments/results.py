@@ -191,6 +191,50 @@ def contender_table(final: pd.DataFrame, contender: str, order: list[str]) -> pd
     return pair_table(final, pairs)
 
 
+SERVER_PHASES = ("select_s", "aggregate_s", "eval_s", "checkpoint_s", "log_s")
+
+
+def run_cost(timing: pd.DataFrame) -> dict[str, float]:
+    """One run's cost from `RunData.timing`, summed over rounds ≥ 1 (a phase a round did not log counts 0):
+    rounds, client value queries (loss / NLL / AU asks) and the seconds of the query phase, the training phase,
+    the server-side phases (SERVER_PHASES) and every logged phase. All NaN for a log without timing records
+    (logs written before the topic existed)."""
+    t = timing[timing["round"] >= 1]
+    names = ["rounds", "client queries", "query s", "training s", "server-side s", "all phases s"]
+    if t.empty:
+        return dict.fromkeys(names, float("nan"))
+
+    def seconds(cols: list[str]) -> float:
+        return float(np.nansum(t[[c for c in cols if c in t]].to_numpy(float)))
+
+    values = [float(len(t)), float(t["queries"].sum()), seconds(["query_s"]), seconds(["train_s"]),
+              seconds(list(SERVER_PHASES)), seconds([c for c in t.columns if c.endswith("_s")])]
+    return dict(zip(names, values))
+
+
+def cost_table(timings: list[tuple[str, int, pd.DataFrame]], order: list[str]) -> pd.DataFrame:
+    """Per cell, `run_cost` of each seed's run in seed order ("a / b"; "n/a" for a log without timing).
+    `timings`: (cell, seed, `RunData.timing`) per federated run."""
+    out = []
+    for cell in order:
+        runs = sorted(((seed, run_cost(t)) for c, seed, t in timings if c == cell), key=lambda r: r[0])
+        if runs:
+            out.append({"cell": cell, "seeds": " / ".join(str(seed) for seed, _ in runs),
+                        **{k: " / ".join("n/a" if math.isnan(cost[k]) else f"{cost[k]:.0f}" for _, cost in runs)
+                           for k in runs[0][1]}})
+    return pd.DataFrame(out)
+
+
+def _cost_section(timings: list[tuple[str, int, pd.DataFrame]], order: list[str]) -> list[str]:
+    table = cost_table(timings, order)
+    if table.empty:
+        return []
+    return [("What each run cost, per seed (rounds ≥ 1 of the round logs' `/fl/round/timing` and "
+             "`/fl/round/candidates`): client value queries (loss / NLL / AU asks) and wall-clock seconds by phase "
+             "as the server saw them. Times depend on what else ran on the machine at the time; queries do not."),
+            "", _markdown(table), ""]
+
+
 def _markdown(df: pd.DataFrame) -> str:
     cols = list(df.columns)
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
@@ -304,6 +348,7 @@ def write_report(study: Study, size: str, seeds: list[int] | None, root: Path) -
          "the same validation scenes."), "",
         _markdown(table), "", *_stratum_section(study, final, order), *_contender_section(study, final, order),
         *_pairs_section(study, final),
+        *_cost_section([(j.cell.name, j.seed, loaded[j.log].timing) for j in federated], order),
         *_paper_section(study, size, final, order),
         "Figures: " + ", ".join(f"[{f}]({f})" for f in figures), "",
         f"Rebuilt by `fltp experiment report {study.name} --size {size}` from the round logs in this folder.", "",

@@ -9,8 +9,19 @@ import numpy as np
 import pandas as pd
 import pytest
 from typer.testing import CliRunner
-from viz_fake_runs import CLIENTS, ROUNDS, SEEDS, STRATEGIES, eval_value, selected_clients, write_run
+from viz_fake_runs import (
+    CLIENTS,
+    ROUNDS,
+    SEEDS,
+    STRATEGIES,
+    eval_value,
+    queried,
+    selected_clients,
+    timing,
+    write_run,
+)
 
+from fltp_flower.experiments.results import cost_table, run_cost
 from viz.cli import viz_app
 from viz.curves import curves_figure
 from viz.load import group_labels, load_run, read_rrd, run_paths
@@ -36,6 +47,41 @@ def test_load_run_reads_the_logged_values(runs: list[Path]) -> None:
     others = [load_run(r) for r in runs]
     assert others[0].group == others[1].group != others[2].group  # seeds share a config, strategies don't
     assert set(group_labels(others).values()) == set(STRATEGIES)
+
+
+def test_load_run_reads_each_rounds_phases_and_query_count(runs: list[Path]) -> None:
+    dr, random = load_run(runs[0]), load_run(runs[2])
+    assert (dr.strategy, random.strategy) == ("fltp-dr", "random")
+    t = dr.timing.set_index("round")
+    assert list(t.index) == list(range(ROUNDS + 1))
+    for rnd in range(1, ROUNDS + 1):
+        assert t.loc[rnd, "queries"] == len(queried("fltp-dr", rnd))
+        assert t.loc[rnd, "query_s"] == pytest.approx(timing("fltp-dr", rnd).get("query_s", np.nan), nan_ok=True)
+    assert t["query_s"].isna().sum() == 1 + ROUNDS // 2  # round 0 and the rounds without a query
+    assert t.loc[0, "queries"] == 0 and np.isnan(t.loc[0, "query_s"])  # round 0 has no query phase
+    assert (random.timing["queries"] == 0).all() and "query_s" not in random.timing
+
+
+def test_cost_table_sums_rounds_after_the_first_per_seed(runs: list[Path]) -> None:
+    loaded = [load_run(r) for r in runs]
+    cost = run_cost(loaded[0].timing)
+    rounds = range(1, ROUNDS + 1)
+    assert cost["rounds"] == ROUNDS
+    assert cost["client queries"] == sum(len(queried("fltp-dr", r)) for r in rounds)
+    assert cost["query s"] > 0 and cost["query s"] == pytest.approx(sum(timing("fltp-dr", r).get("query_s", 0) for r in rounds))
+    assert cost["training s"] == pytest.approx(sum(timing("fltp-dr", r)["train_s"] for r in rounds))
+    server = ("select_s", "aggregate_s", "eval_s", "checkpoint_s", "log_s")
+    assert cost["server-side s"] == pytest.approx(sum(timing("fltp-dr", r).get(k, 0) for r in rounds for k in server))
+    assert cost["all phases s"] == pytest.approx(sum(sum(timing("fltp-dr", r).values()) for r in rounds))
+    assert run_cost(loaded[2].timing)["query s"] == 0.0
+    table = cost_table([(r.strategy, r.seed, r.timing) for r in reversed(loaded)], ["fltp-dr", "random", "none"])
+    table = table.set_index("cell")
+    assert list(table.index) == ["fltp-dr", "random"]  # the order asked for; a cell without runs is left out
+    assert table.loc["fltp-dr", "seeds"] == " / ".join(str(s) for s in SEEDS)  # seed order, not input order
+    assert table.loc["fltp-dr", "client queries"] == " / ".join([f"{cost['client queries']:.0f}"] * len(SEEDS))
+    no_timing = loaded[0].timing.iloc[0:0]  # a log written before the timing topic existed
+    old = cost_table([("fltp-dr", 0, no_timing), ("fltp-dr", 1, loaded[1].timing)], ["fltp-dr"]).iloc[0]
+    assert old["rounds"] == f"n/a / {ROUNDS}" and old["client queries"].startswith("n/a / ")
 
 
 def test_curves_show_the_mean_over_seeds_per_strategy(runs: list[Path], tmp_path: Path) -> None:

@@ -26,6 +26,21 @@ def selected_clients(strategy: str, seed: int, rnd: int) -> dict[int, str]:
     return {2: "complexity", 1 if rnd % 2 else 3: "loss"}
 
 
+def queried(strategy: str, rnd: int) -> list[int]:
+    """The clients a fake run asks for their loss in round `rnd` (all on odd rounds, none on even rounds, as
+    FLTP-NLL between its query rounds; none for random)."""
+    return list(CLIENTS) if strategy != "random" and rnd % 2 else []
+
+
+def timing(strategy: str, rnd: int) -> dict[str, float]:
+    """The phase seconds a fake run logs for round `rnd` (round 0: evaluation only; `query_s` only in a round
+    that queried)."""
+    if rnd == 0:
+        return {"eval_s": 0.25, "log_s": 0.125}
+    query = {"query_s": 1.5 * rnd} if queried(strategy, rnd) else {}
+    return {**query, "select_s": 0.125, "train_s": 2.0 + rnd, "aggregate_s": 0.25, "eval_s": 0.5, "log_s": 0.125}
+
+
 def write_run(folder: Path, strategy: str, seed: int, alpha: float = 0.5, rounds: int = ROUNDS) -> Path:
     folder.mkdir(parents=True)
     config = {
@@ -55,6 +70,7 @@ def write_run(folder: Path, strategy: str, seed: int, alpha: float = 0.5, rounds
                     {
                         "round": rnd,
                         "pool": list(CLIENTS),
+                        "queried": queried(strategy, rnd),
                         "value_name": "loss",
                         "values": [
                             {"id": c, "value": 1.0 + c / 10, "num_examples": n}
@@ -84,5 +100,6 @@ def write_run(folder: Path, strategy: str, seed: int, alpha: float = 0.5, rounds
             metrics = {m: eval_value(strategy, seed, rnd, m) for m in ("minADE", "minFDE", "MR", "NLL")}
             metrics["minADE/E"] = metrics["minADE"] / 2
             log.log("/fl/round/eval", {"round": rnd, "metrics": metrics})
+            log.log("/fl/round/timing", {"round": rnd, **timing(strategy, rnd)})
             log.flush()
     return folder
