@@ -148,6 +148,49 @@ def _stratum_section(study: Study, final: pd.DataFrame, order: list[str]) -> lis
     return [intro, "", _markdown(table), ""]
 
 
+def round_table(results: pd.DataFrame, reference_of: Callable[[str], str], order: list[str]) -> pd.DataFrame:
+    """`summary_table`'s means and paired differences (minADE, minFDE) at every evaluated round ≥ 1, one row per
+    round × cell, rounds ascending."""
+    cols = ["cell", "seeds", "minADE", "minFDE", "ΔminADE", "ΔminFDE"]
+    parts = []
+    for rnd in sorted(r for r in results["round"].unique() if r >= 1):
+        table = summary_table(results[results["round"] == rnd], reference_of, order)
+        parts.append(table.reindex(columns=cols).assign(round=int(rnd)))
+    return pd.concat(parts, ignore_index=True)[["round", *cols]] if parts else pd.DataFrame(columns=["round", *cols])
+
+
+def first_round_beating_cv(results: pd.DataFrame, order: list[str]) -> pd.DataFrame:
+    """Per cell, each seed's first evaluated round ≥ 1 whose model beats constant velocity on both minADE and
+    minFDE, in seed order ("a / b"; "never" where no round does, "n/a" without CV)."""
+    out = []
+    for cell in order:
+        g = results[(results["cell"] == cell) & (results["round"] >= 1)]
+        if g.empty:
+            continue
+        each = []
+        for _, run in sorted(g.groupby("seed"), key=lambda kv: kv[0]):
+            if "cv/minADE" not in run or run["cv/minADE"].isna().all():
+                each.append("n/a")
+                continue
+            beats = run[(run["minADE"] < run["cv/minADE"]) & (run["minFDE"] < run["cv/minFDE"])]
+            each.append(str(int(beats["round"].min())) if len(beats) else "never")
+        out.append({"cell": cell, "seeds": " / ".join(str(s) for s in sorted(g["seed"].unique())),
+                    "first round beating CV": " / ".join(each)})
+    return pd.DataFrame(out)
+
+
+def _round_section(study: Study, results: pd.DataFrame, order: list[str]) -> list[str]:
+    if not study.by_round:
+        return []
+    table = round_table(results, lambda c: study.reference_of(c, order), order)
+    if table.empty:
+        return []
+    return [("Every evaluated round (a claim on convergence): mean over seeds and the paired difference to the "
+             "reference cell at that round (95 % paired t, `*` where it excludes 0); then each seed's first "
+             "evaluated round whose model beats constant velocity on both minADE and minFDE."), "",
+            _markdown(table), "", _markdown(first_round_beating_cv(results, order)), ""]
+
+
 def paired_runs(final: pd.DataFrame, cell: str, other: str) -> tuple[pd.DataFrame, pd.DataFrame]:
     """The final rows of `cell` and of `other` (indexed by seed) on the seeds both have, in seed order."""
     mine, theirs = (final[final["cell"] == c].set_index("seed") for c in (cell, other))
@@ -346,7 +389,8 @@ def write_report(study: Study, size: str, seeds: list[int] | None, root: Path) -
          f"difference to the reference cell (`{study.reference}` of the same group; same seed: same partition "
          "and initial model) with a 95 % paired-t interval, `*` where it excludes 0. CV = constant velocity on "
          "the same validation scenes."), "",
-        _markdown(table), "", *_stratum_section(study, final, order), *_contender_section(study, final, order),
+        _markdown(table), "", *_stratum_section(study, final, order), *_round_section(study, results, order),
+        *_contender_section(study, final, order),
         *_pairs_section(study, final),
         *_cost_section([(j.cell.name, j.seed, loaded[j.log].timing) for j in federated], order),
         *_paper_section(study, size, final, order),

@@ -79,6 +79,7 @@ class Study:
     seeds: dict[str, tuple[int, ...]] = field(default_factory=lambda: {"small": (1, 2), "paper": (1, 2, 3)})
     contender: str = ""
     by_stratum: bool = False  # the report also tabulates each cell's final metrics per validation stratum E / M / H
+    by_round: bool = False  # the report also compares the cells at every evaluated round (claims on convergence)
     pairs: tuple[tuple[str, str], ...] = ()
 
     def reference_of(self, cell: str, names: list[str]) -> str:
@@ -173,7 +174,7 @@ STUDIES: dict[str, Study] = {s.name: s for s in (
           "'Performance comparison across selection methods')", _selection, "random",
           seeds={"small": (1, 2, 3), "paper": (1, 2, 3)}, contender="fltp-dr"),
     Study("uncertainty", "FLTP vs FLTP-NLL / FLTP-AU at two f2 (paper Table 'Performance on Argoverse "
-          "Validation Set')", _uncertainty, "fltp"),
+          "Validation Set')", _uncertainty, "fltp", by_round=True),
     Study("mixture", "training mixture Mix(p_H, p_M, p_E) (paper Table 'Consolidated', Panel A)", _mixture,
           "mix-0.25-0-0.75"),
     Study("f1", "selection ratio f1 (Panel B)", _f1, "f1-0.1"),

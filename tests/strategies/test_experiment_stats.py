@@ -13,9 +13,11 @@ from fltp_flower.experiments.results import (
     contender_table,
     delta_text,
     final_rows,
+    first_round_beating_cv,
     pair_table,
     paired_interval,
     paper_table,
+    round_table,
     stratum_table,
     summary_table,
 )
@@ -80,6 +82,44 @@ def test_summary_table_pairs_by_seed_and_marks_distinguishable_differences() -> 
     beats = int(((ref["minADE"] < ref["cv/minADE"]) & (ref["minFDE"] < ref["cv/minFDE"])).sum())
     assert 0 < beats < 4 and table.loc["random", "beats CV"] == f"{beats}/4"
     assert "ΔminADE" not in table.columns or pd.isna(table.loc["random", "ΔminADE"])
+
+
+def _per_round_results() -> pd.DataFrame:
+    """Two cells × 3 seeds × rounds 0-3: "faster" is 1.5 m ahead of "fltp" at round 2 only (and level at 1 and 3);
+    CV is 5 m / 10 m, beaten first at round 2 by "faster" and at round 3 by "fltp" (never by "fltp" on seed 2, and
+    on seed 1 its round-3 model beats CV on minADE only)."""
+    rows = []
+    for seed in range(3):
+        for cell in ("fltp", "faster"):
+            for rnd, ade in ((0, 12.0), (1, 8.0), (2, 6.0), (3, 4.0)):
+                ade = ade + 0.1 * seed + 0.01 * (seed * seed % 3)
+                if cell == "faster" and rnd == 2:
+                    ade -= 1.5
+                if cell == "fltp" and seed == 2 and rnd == 3:
+                    ade = 5.5
+                fde = 11.0 if (cell, seed, rnd) == ("fltp", 1, 3) else 2 * ade
+                rows.append({"cell": cell, "seed": seed, "round": rnd, "minADE": ade, "minFDE": fde,
+                             "MR": 0.5, "cv/minADE": 5.0, "cv/minFDE": 10.0})
+    return pd.DataFrame(rows)
+
+
+def test_round_table_pairs_the_cells_at_every_evaluated_round() -> None:
+    table = round_table(_per_round_results(), lambda c: "fltp", ["fltp", "faster"])
+    assert list(zip(table["round"], table["cell"])) == [(r, c) for r in (1, 2, 3) for c in ("fltp", "faster")]
+    faster = table[table["cell"] == "faster"].set_index("round")
+    assert faster.loc[2, "ΔminADE"].startswith("-1.500") and faster.loc[2, "ΔminADE"].endswith("*")
+    assert not faster.loc[1, "ΔminADE"].endswith("*")
+    assert table[table["cell"] == "fltp"]["ΔminADE"].isna().all()  # the reference has no difference to itself
+
+
+def test_first_round_beating_cv_is_per_seed_and_says_never() -> None:
+    results = _per_round_results()
+    table = first_round_beating_cv(results, ["fltp", "faster", "absent"]).set_index("cell")
+    assert list(table.index) == ["fltp", "faster"]
+    assert table.loc["faster", "first round beating CV"] == "2 / 2 / 2"
+    assert table.loc["fltp", "first round beating CV"] == "3 / never / never"
+    no_cv = first_round_beating_cv(results.assign(**{"cv/minADE": float("nan")}), ["fltp"])
+    assert no_cv.iloc[0]["first round beating CV"] == "n/a / n/a / n/a"
 
 
 def test_contender_is_paired_with_every_other_method_of_its_group_only() -> None:
