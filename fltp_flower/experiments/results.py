@@ -83,6 +83,11 @@ def paired_interval(diff: np.ndarray, level: float = 0.95) -> tuple[float, float
     return mean, mean - half, mean + half
 
 
+def beats_cv(rows: pd.DataFrame) -> pd.Series:
+    """(rows,) bool: does each row's model beat constant velocity on both minADE and minFDE?"""
+    return (rows["minADE"] < rows[f"{CV_PREFIX}minADE"]) & (rows["minFDE"] < rows[f"{CV_PREFIX}minFDE"])
+
+
 def summary_table(final: pd.DataFrame, reference_of: Callable[[str], str], order: list[str]) -> pd.DataFrame:
     """Per cell: seeds, mean ± sd of METRICS, CV's minADE/minFDE, how many seeds beat CV on both, and the
     paired difference (minADE, minFDE) to its reference cell `reference_of(cell)` with its interval."""
@@ -102,8 +107,7 @@ def summary_table(final: pd.DataFrame, reference_of: Callable[[str], str], order
                 row[f"CV {m}"] = f"{g[f'{CV_PREFIX}{m}'].mean():.3f}"
         if "cv/minADE" in g and "cv/minFDE" in g:
             known = g[g["cv/minADE"].notna() & g["cv/minFDE"].notna()]
-            beats = (known["minADE"] < known["cv/minADE"]) & (known["minFDE"] < known["cv/minFDE"])
-            row["beats CV"] = f"{int(beats.sum())}/{len(known)}" if len(known) else "n/a"
+            row["beats CV"] = f"{int(beats_cv(known).sum())}/{len(known)}" if len(known) else "n/a"
         if cell != reference and not ref.empty:
             a, b = paired_runs(final, cell, reference)
             row["reference"] = reference
@@ -168,11 +172,11 @@ def first_round_beating_cv(results: pd.DataFrame, order: list[str]) -> pd.DataFr
         if g.empty:
             continue
         each = []
-        for _, run in sorted(g.groupby("seed"), key=lambda kv: kv[0]):
+        for _, run in g.groupby("seed"):  # groupby sorts by seed
             if "cv/minADE" not in run or run["cv/minADE"].isna().all():
                 each.append("n/a")
                 continue
-            beats = run[(run["minADE"] < run["cv/minADE"]) & (run["minFDE"] < run["cv/minFDE"])]
+            beats = run[beats_cv(run)]
             each.append(str(int(beats["round"].min())) if len(beats) else "never")
         out.append({"cell": cell, "seeds": " / ".join(str(s) for s in sorted(g["seed"].unique())),
                     "first round beating CV": " / ".join(each)})
