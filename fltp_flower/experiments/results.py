@@ -282,6 +282,39 @@ def _cost_section(timings: list[tuple[str, int, pd.DataFrame]], order: list[str]
             "", _markdown(table), ""]
 
 
+def run_corpus(clients: pd.DataFrame) -> dict[str, float]:
+    """What one run trained on, from `RunData.clients` (id, num_examples, kappa_mean): clients, training
+    scenes (sum of K_c) and their mean complexity (the K_c-weighted mean of κ̄_c). NaN without client records."""
+    if clients.empty:
+        return {"clients": float("nan"), "training scenes": float("nan"), "mean κ": float("nan")}
+    k = clients["num_examples"].to_numpy(float)
+    mean_kappa = float((k * clients["kappa_mean"].to_numpy(float)).sum() / k.sum()) if k.sum() > 0 else float("nan")
+    return {"clients": float(len(clients)), "training scenes": float(k.sum()), "mean κ": mean_kappa}
+
+
+def corpus_table(corpora: list[tuple[str, int, pd.DataFrame]], order: list[str]) -> pd.DataFrame:
+    """Per cell, `run_corpus` of each seed's run in seed order ("a / b"; "n/a" where a log has no client
+    records). `corpora`: (cell, seed, `RunData.clients`) per federated run."""
+    out = []
+    for cell in order:
+        runs = sorted(((seed, run_corpus(c)) for name, seed, c in corpora if name == cell), key=lambda r: r[0])
+        if runs:
+            row: dict[str, str] = {"cell": cell, "seeds": " / ".join(str(seed) for seed, _ in runs)}
+            for key, fmt in (("clients", "{:.0f}"), ("training scenes", "{:.0f}"), ("mean κ", "{:.3f}")):
+                row[key] = " / ".join("n/a" if math.isnan(v[key]) else fmt.format(v[key]) for _, v in runs)
+            out.append(row)
+    return pd.DataFrame(out)
+
+
+def _corpus_section(corpora: list[tuple[str, int, pd.DataFrame]], order: list[str]) -> list[str]:
+    table = corpus_table(corpora, order)
+    if table.empty:
+        return []
+    return [("What each run trained on, per seed (the round logs' `/fl/clients`): the clients, their training "
+             "scenes (sum of K_c) and the scenes' mean complexity (K_c-weighted mean of κ̄_c). Cells that differ "
+             "here differ in more than the setting they name."), "", _markdown(table), ""]
+
+
 def _markdown(df: pd.DataFrame) -> str:
     cols = list(df.columns)
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
@@ -396,6 +429,7 @@ def write_report(study: Study, size: str, seeds: list[int] | None, root: Path) -
         _markdown(table), "", *_stratum_section(study, final, order), *_round_section(study, results, order),
         *_contender_section(study, final, order),
         *_pairs_section(study, final),
+        *_corpus_section([(j.cell.name, j.seed, loaded[j.log].clients) for j in federated], order),
         *_cost_section([(j.cell.name, j.seed, loaded[j.log].timing) for j in federated], order),
         *_paper_section(study, size, final, order),
         "Figures: " + ", ".join(f"[{f}]({f})" for f in figures), "",

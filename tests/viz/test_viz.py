@@ -21,7 +21,7 @@ from viz_fake_runs import (
     write_run,
 )
 
-from fltp_flower.experiments.results import cost_table, run_cost
+from fltp_flower.experiments.results import corpus_table, cost_table, run_corpus, run_cost
 from viz.cli import viz_app
 from viz.curves import curves_figure
 from viz.load import group_labels, load_run, read_rrd, run_paths
@@ -82,6 +82,25 @@ def test_cost_table_sums_rounds_after_the_first_per_seed(runs: list[Path]) -> No
     no_timing = loaded[0].timing.iloc[0:0]  # a log written before the timing topic existed
     old = cost_table([("fltp-dr", 0, no_timing), ("fltp-dr", 1, loaded[1].timing)], ["fltp-dr"]).iloc[0]
     assert old["rounds"] == f"n/a / {ROUNDS}" and old["client queries"].startswith("n/a / ")
+
+
+def test_corpus_table_gives_each_seeds_clients_scenes_and_scene_weighted_kappa(runs: list[Path]) -> None:
+    clients = load_run(runs[0]).clients
+    corpus = run_corpus(clients)
+    assert corpus["clients"] == len(CLIENTS)
+    assert corpus["training scenes"] == sum(n for n, _ in CLIENTS.values())
+    weighted = sum(n * k for n, k in CLIENTS.values()) / sum(n for n, _ in CLIENTS.values())
+    assert corpus["mean κ"] == pytest.approx(weighted)  # weighted by K_c, not the plain mean over clients
+    assert weighted != pytest.approx(np.mean([k for _, k in CLIENTS.values()]))
+    smaller = clients[clients["id"] != 3]  # seed 0 of the cell below: client 3 missing
+    table = corpus_table([("cell", 1, clients), ("other", 0, clients), ("cell", 0, smaller), ("cell", 2, clients.iloc[0:0])],
+                         ["cell", "absent", "other"]).set_index("cell")
+    assert list(table.index) == ["cell", "other"]
+    row = table.loc["cell"]
+    assert row["seeds"] == "0 / 1 / 2"  # seed order, not input order
+    assert row["clients"] == f"{len(CLIENTS) - 1} / {len(CLIENTS)} / n/a"
+    assert row["training scenes"] == f"{sum(n for n, _ in CLIENTS.values()) - CLIENTS[3][0]} / {corpus['training scenes']:.0f} / n/a"
+    assert row["mean κ"].split(" / ")[1] == f"{weighted:.3f}"
 
 
 def test_curves_show_the_mean_over_seeds_per_strategy(runs: list[Path], tmp_path: Path) -> None:
