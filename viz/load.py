@@ -1,24 +1,35 @@
 """Run outputs -> pandas: the MCAP round log (SPEC §7) as tables, and a `.rrd` read back by entity.
 
 A RUN is a run output folder (holding `rounds.mcap`, maybe `recording.rrd`) or the path of a `.mcap`.
-Runs "share a config" when their /fl/run config is equal once `seed` and `output-dir` are removed.
+Runs "share a config" when their /fl/run config is equal once `seed` and `output-dir` are removed and the app keys
+a log lacks are set to their defaults (`run_setting`).
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import MISSING, dataclass, fields
 from pathlib import Path
 from typing import Any
 
 import pandas as pd
 
+from fltp_flower.config import RunConfig
 from fltp_flower.data.errors import DataError
 from fltp_flower.recording.mcap_log import read_metadata, read_run_log
 
 MCAP_NAME = "rounds.mcap"
 RRD_NAME = "recording.rrd"
 IGNORED_IN_GROUP = ("seed", "output-dir", "output_dir")
+
+
+def run_setting(config: dict[str, Any]) -> dict[str, Any]:
+    """A run config as the setting it ran: without IGNORED_IN_GROUP, and with each app key the log lacks at
+    its default (a log written before the key existed ran what the default does), so that runs of one setting
+    logged by older and newer code group together."""
+    defaults = {f.name.replace("_", "-"): f.default for f in fields(RunConfig) if f.default is not MISSING}
+    merged = {**defaults, **config}
+    return {k: v for k, v in merged.items() if k not in IGNORED_IN_GROUP}
 
 
 @dataclass(frozen=True)
@@ -78,9 +89,8 @@ class RunData:
 
     @property
     def group(self) -> str:
-        """The config minus seed/output-dir, as sorted JSON (runs of one group differ only by seed)."""
-        rest = {k: v for k, v in self.config.items() if k not in IGNORED_IN_GROUP}
-        return json.dumps(rest, sort_keys=True, default=str)
+        """`run_setting` of the config as sorted JSON (runs of one group differ only by seed)."""
+        return json.dumps(run_setting(self.config), sort_keys=True, default=str)
 
     def train_loss(self) -> pd.DataFrame:
         """round, train_loss: the example-weighted mean client loss of each round."""
@@ -175,7 +185,7 @@ def metrics_long(runs: list[RunData]) -> pd.DataFrame:
 
 def group_labels(runs: list[RunData]) -> dict[str, str]:
     """A short legend label per group: the strategy, plus the config keys that differ between groups."""
-    configs = {r.group: {k: v for k, v in r.config.items() if k not in IGNORED_IN_GROUP} for r in runs}
+    configs = {r.group: run_setting(r.config) for r in runs}
     keys = sorted({k for c in configs.values() for k in c})
     varying = [
         k

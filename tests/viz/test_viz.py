@@ -23,7 +23,7 @@ from viz_fake_runs import (
 
 from fltp_flower.experiments.results import corpus_table, cost_table, run_corpus, run_cost
 from viz.cli import viz_app
-from viz.curves import curves_figure
+from viz.curves import curves_figure, seed_summary
 from viz.load import group_labels, load_run, read_rrd, run_paths
 from viz.selection import selection_figure, selection_frequency
 from viz.tables import results_table
@@ -101,6 +101,18 @@ def test_corpus_table_gives_each_seeds_clients_scenes_and_scene_weighted_kappa(r
     assert row["clients"] == f"{len(CLIENTS) - 1} / {len(CLIENTS)} / n/a"
     assert row["training scenes"] == f"{sum(n for n, _ in CLIENTS.values()) - CLIENTS[3][0]} / {corpus['training scenes']:.0f} / n/a"
     assert row["mean κ"].split(" / ")[1] == f"{weighted:.3f}"
+
+
+def test_a_key_missing_from_an_older_log_groups_as_its_default(tmp_path: Path) -> None:
+    older = load_run(write_run(tmp_path / "older", "fltp-dr", 0))  # logged before max-in-flight existed
+    newer = load_run(write_run(tmp_path / "newer", "fltp-dr", 1, extra={"max-in-flight": 0}))  # the default
+    other = load_run(write_run(tmp_path / "other", "fltp-dr", 2, extra={"max-in-flight": 4}))
+    assert "max-in-flight" not in older.config  # the run's own config is left as logged
+    assert older.group == newer.group != other.group
+    labels = group_labels([older, newer, other])
+    assert labels[other.group] == "fltp-dr max-in-flight=4" and labels[older.group] == "fltp-dr max-in-flight=0"
+    summary = seed_summary([older, newer, other], ["minADE"])
+    assert set(summary.loc[summary["round"] == 1, "n"]) == {2, 1}  # older + newer average as one setting
 
 
 def test_curves_show_the_mean_over_seeds_per_strategy(runs: list[Path], tmp_path: Path) -> None:

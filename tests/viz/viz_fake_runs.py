@@ -41,7 +41,10 @@ def timing(strategy: str, rnd: int) -> dict[str, float]:
     return {**query, "select_s": 0.125, "train_s": 2.0 + rnd, "aggregate_s": 0.25, "eval_s": 0.5, "log_s": 0.125}
 
 
-def write_run(folder: Path, strategy: str, seed: int, alpha: float = 0.5, rounds: int = ROUNDS) -> Path:
+def write_run(
+    folder: Path, strategy: str, seed: int, alpha: float = 0.5, rounds: int = ROUNDS, extra: dict | None = None
+) -> Path:
+    """A fake run's folder; `extra`: further run-config keys to log."""
     folder.mkdir(parents=True)
     config = {
         "strategy": strategy,
@@ -50,6 +53,7 @@ def write_run(folder: Path, strategy: str, seed: int, alpha: float = 0.5, rounds
         "num-server-rounds": rounds,
         "model": "hivt-64",
         "output-dir": str(folder),
+        **(extra or {}),
     }
     with RoundLog(folder / "rounds.mcap", metadata={"strategy": strategy, "seed": seed}) as log:
         log.log("/fl/run", {"config": config, "versions": {}, "seed": seed})
