@@ -29,6 +29,9 @@ def run_setting(config: dict[str, Any]) -> dict[str, Any]:
     logged by older and newer code group together."""
     defaults = {f.name.replace("_", "-"): f.default for f in fields(RunConfig) if f.default is not MISSING}
     merged = {**defaults, **config}
+    for key, value in merged.items():  # alpha = 1 and alpha = 1.0 are one setting, as RunConfig parses them
+        if isinstance(defaults.get(key), float) and isinstance(value, int) and not isinstance(value, bool):
+            merged[key] = float(value)
     return {k: v for k, v in merged.items() if k not in IGNORED_IN_GROUP}
 
 

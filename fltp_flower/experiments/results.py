@@ -310,9 +310,10 @@ def _corpus_section(corpora: list[tuple[str, int, pd.DataFrame]], order: list[st
     table = corpus_table(corpora, order)
     if table.empty:
         return []
-    return [("What each run trained on, per seed (the round logs' `/fl/clients`): the clients, their training "
-             "scenes (sum of K_c) and the scenes' mean complexity (K_c-weighted mean of κ̄_c). Cells that differ "
-             "here differ in more than the setting they name."), "", _markdown(table), ""]
+    return [("What each run trained on, per seed (the federation's data: every client in the round log's "
+             "`/fl/clients`, selected or not): the clients, their training scenes (sum of K_c) and the scenes' mean "
+             "complexity (K_c-weighted mean of κ̄_c). Cells that differ here differ in more than the setting they "
+             "name."), "", _markdown(table), ""]
 
 
 def _markdown(df: pd.DataFrame) -> str:

@@ -42,6 +42,10 @@ def test_smoke_study_runs_skips_finished_cells_and_rebuilds_its_report(flower, t
     assert results["minADE"].notna().all()
     text = report.read_text()
     assert "| fltp-dr |" in text and "| random |" in text and "curves.png" in text
+    trained_on = text.split("What each run trained on", 1)[1].split("What each run cost", 1)[0]
+    scenes = {line.split(" | ")[0].strip("| "): line.split(" | ")[3] for line in trained_on.splitlines()
+              if line.startswith("| ") and not line.startswith("| cell")}
+    assert set(scenes) == {"random", "fltp-dr"} and scenes["random"] == scenes["fltp-dr"] and int(scenes["random"]) > 0
     assert (report.parent / "curves.png").stat().st_size > 0
     first_csv = (report.parent / "results.csv").read_bytes()
 

@@ -8,6 +8,7 @@ import matplotlib.image as mpimg
 import numpy as np
 import pandas as pd
 import pytest
+import tomllib
 from typer.testing import CliRunner
 from viz_fake_runs import (
     CLIENTS,
@@ -24,7 +25,7 @@ from viz_fake_runs import (
 from fltp_flower.experiments.results import corpus_table, cost_table, run_corpus, run_cost
 from viz.cli import viz_app
 from viz.curves import curves_figure, seed_summary
-from viz.load import group_labels, load_run, read_rrd, run_paths
+from viz.load import group_labels, load_run, read_rrd, run_paths, run_setting
 from viz.selection import selection_figure, selection_frequency
 from viz.tables import results_table
 
@@ -100,7 +101,9 @@ def test_corpus_table_gives_each_seeds_clients_scenes_and_scene_weighted_kappa(r
     assert row["seeds"] == "0 / 1 / 2"  # seed order, not input order
     assert row["clients"] == f"{len(CLIENTS) - 1} / {len(CLIENTS)} / n/a"
     assert row["training scenes"] == f"{sum(n for n, _ in CLIENTS.values()) - CLIENTS[3][0]} / {corpus['training scenes']:.0f} / n/a"
-    assert row["mean κ"].split(" / ")[1] == f"{weighted:.3f}"
+    kappas = [sum(n * k for c, (n, k) in CLIENTS.items() if c != 3) / sum(n for c, (n, _) in CLIENTS.items() if c != 3),
+              weighted]
+    assert row["mean κ"] == " / ".join([*(f"{k:.3f}" for k in kappas), "n/a"])
 
 
 def test_a_key_missing_from_an_older_log_groups_as_its_default(tmp_path: Path) -> None:
@@ -113,6 +116,12 @@ def test_a_key_missing_from_an_older_log_groups_as_its_default(tmp_path: Path) -
     assert labels[other.group] == "fltp-dr max-in-flight=4" and labels[older.group] == "fltp-dr max-in-flight=0"
     summary = seed_summary([older, newer, other], ["minADE"])
     assert set(summary.loc[summary["round"] == 1, "n"]) == {2, 1}  # older + newer average as one setting
+    assert run_setting({"alpha": 1}) == run_setting({"alpha": 1.0})  # as RunConfig parses them
+
+
+def test_the_defaults_filled_in_are_the_apps_own() -> None:
+    app = tomllib.loads((Path(__file__).parents[2] / "pyproject.toml").read_text())["tool"]["flwr"]["app"]["config"]
+    assert run_setting({}) == {k: v for k, v in app.items() if k not in ("seed", "output-dir")}
 
 
 def test_curves_show_the_mean_over_seeds_per_strategy(runs: list[Path], tmp_path: Path) -> None:
