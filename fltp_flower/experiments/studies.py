@@ -176,7 +176,9 @@ STUDIES: dict[str, Study] = {s.name: s for s in (
     Study("uncertainty", "FLTP vs FLTP-NLL / FLTP-AU at two f2 (paper Table 'Performance on Argoverse "
           "Validation Set')", _uncertainty, "fltp", by_round=True),
     Study("mixture", "training mixture Mix(p_H, p_M, p_E) (paper Table 'Consolidated', Panel A)", _mixture,
-          "mix-0.25-0-0.75"),
+          "mix-0.25-0-0.75",  # the paper's claim "at a fixed p_H the rest on M is at least as good as on E":
+          pairs=(("mix-0.25-0.75-0", "mix-0.25-0-0.75"), ("mix-0.5-0.5-0", "mix-0.5-0-0.5"),
+                 ("mix-0.75-0.25-0", "mix-0.75-0-0.25"))),
     Study("f1", "selection ratio f1 (Panel B)", _f1, "f1-0.1"),
     Study("nu", "balance ν of FLTP-DR (Panel C)", _nu, "nu-0"),
     Study("complexity-grid", "training complexity E / M / H / mixed, validated per stratum (paper Fig. "
