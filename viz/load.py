@@ -21,16 +21,16 @@ from fltp_flower.recording.mcap_log import read_metadata, read_run_log
 MCAP_NAME = "rounds.mcap"
 RRD_NAME = "recording.rrd"
 IGNORED_IN_GROUP = ("seed", "output-dir", "output_dir")
+APP_DEFAULTS = {f.name.replace("_", "-"): f.default for f in fields(RunConfig) if f.default is not MISSING}
 
 
 def run_setting(config: dict[str, Any]) -> dict[str, Any]:
     """A run config as the setting it ran: without IGNORED_IN_GROUP, and with each app key the log lacks at
-    its default (a log written before the key existed ran what the default does), so that runs of one setting
-    logged by older and newer code group together."""
-    defaults = {f.name.replace("_", "-"): f.default for f in fields(RunConfig) if f.default is not MISSING}
-    merged = {**defaults, **config}
+    its default (APP_DEFAULTS; a log written before the key existed ran what the default does), so that runs of
+    one setting logged by older and newer code group together."""
+    merged = {**APP_DEFAULTS, **config}
     for key, value in merged.items():  # alpha = 1 and alpha = 1.0 are one setting, as RunConfig parses them
-        if isinstance(defaults.get(key), float) and isinstance(value, int) and not isinstance(value, bool):
+        if isinstance(APP_DEFAULTS.get(key), float) and isinstance(value, int) and not isinstance(value, bool):
             merged[key] = float(value)
     return {k: v for k, v in merged.items() if k not in IGNORED_IN_GROUP}
 
