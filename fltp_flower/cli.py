@@ -72,6 +72,7 @@ def score(data: str = typer.Argument(..., help=DATA_HELP)) -> None:
 def partition(data: str = typer.Argument(..., help=DATA_HELP), clients: int = 10, alpha: float = 0.5,
               seed: int = 0, val_size: int = 60, min_size: int = 2,
               mixture: str | None = typer.Option(None, help="p_H,p_M,p_E training mixture, e.g. 0.5,0.5,0"),
+              mixture_size: int = typer.Option(0, help="scenes the mixture draws (0: the largest its shares allow)"),
               out: Path | None = typer.Option(None, "-o", help="manifest path (default: in the work folder)")) -> None:
     """Complexity-aware Dirichlet(alpha) partition (alpha <= 0: IID), written once as a manifest."""
     from fltp_flower.corpus import manifest_path, metadata, open_corpus
@@ -81,9 +82,13 @@ def partition(data: str = typer.Argument(..., help=DATA_HELP), clients: int = 10
     mix = None if mixture is None else tuple(float(x) for x in mixture.split(","))
     if mix is not None and len(mix) != 3:
         _fail(f"--mixture needs three numbers p_H,p_M,p_E, got {mixture!r}")
+    if mixture_size < 0 or (mixture_size and mix is None):
+        _fail(f"--mixture-size must be 0 or a positive number of scenes with --mixture, got {mixture_size}")
+    size = mixture_size or None
     manifest = build_manifest(metadata(corpus), clients, None if alpha <= 0 else alpha, seed, val_size,
-                              mixture=mix, min_size=min_size, source=corpus.source)  # type: ignore[arg-type]
-    path = out or manifest_path(corpus, clients, alpha, seed, val_size)
+                              mixture=mix, min_size=min_size, source=corpus.source,  # type: ignore[arg-type]
+                              mixture_size=size)
+    path = out or manifest_path(corpus, clients, alpha, seed, val_size, mix, size)  # type: ignore[arg-type]
     write_manifest(manifest, path)
     typer.echo(f"manifest: {path}")
     typer.echo(json.dumps({c: len(v) for c, v in manifest.clients.items()}))

@@ -51,6 +51,7 @@ class RunConfig:
     init: str = ""  # the initial global model: "" = random (seeded), a checkpoint path, or "builtin:<model>"
     aggregation: str = "fedavg"  # "fedavg" (weights K_c) or "hajek" (K_c / π_c; docs/experiments.md)
     mixture: str = ""  # training mixture "p_H,p_M,p_E" of the clients' data (paper Panel A); "" = all of it
+    mixture_size: int = 0  # scenes the mixture draws; 0 = the largest its shares allow
 
     def mixture_tuple(self) -> tuple[float, float, float] | None:
         """`mixture` as (p_H, p_M, p_E), None when empty; ValueError naming the key when malformed."""
@@ -64,6 +65,14 @@ class RunConfig:
             raise ValueError(f"run-config mixture must be three shares p_H,p_M,p_E >= 0 summing to 1, "
                              f"got {self.mixture!r}")
         return parts  # type: ignore[return-value]
+
+    def mixture_scenes(self) -> int | None:
+        """`mixture-size` as a scene count, None for 0 (the largest the shares allow); ValueError naming the key
+        when negative or set without a `mixture`."""
+        if self.mixture_size < 0 or (self.mixture_size > 0 and self.mixture_tuple() is None):
+            raise ValueError(f"run-config mixture-size must be 0 or a positive number of scenes with a mixture, "
+                             f"got {self.mixture_size} (mixture {self.mixture!r})")
+        return self.mixture_size or None
 
     @classmethod
     def from_flower(cls, run_config: dict[str, Any]) -> RunConfig:

@@ -118,22 +118,25 @@ def metadata(corpus: Corpus, strict: bool = False) -> pd.DataFrame:
 
 
 def manifest_path(corpus: Corpus, num_clients: int, alpha: float, seed: int, val_size: int,
-                  mixture: tuple[float, float, float] | None = None) -> Path:
+                  mixture: tuple[float, float, float] | None = None, mixture_size: int | None = None) -> Path:
     tag = "iid" if alpha <= 0 else f"a{alpha:g}"
     mix = "" if mixture is None else "-mix" + "-".join(f"{x:g}" for x in mixture)
+    mix += "" if mixture_size is None else f"-n{mixture_size}"
     return corpus.work / "manifests" / f"c{num_clients}-{tag}-s{seed}-v{val_size}{mix}.json"
 
 
 def ensure_manifest(corpus: Corpus, num_clients: int, alpha: float, seed: int, val_size: int,
-                    mixture: tuple[float, float, float] | None = None) -> Manifest:
+                    mixture: tuple[float, float, float] | None = None, mixture_size: int | None = None
+                    ) -> Manifest:
     """The manifest for these settings, partitioned once and then read back (alpha <= 0: IID; `mixture`:
-    the clients share a Mix(p_H, p_M, p_E) of the training split)."""
-    path = manifest_path(corpus, num_clients, alpha, seed, val_size, mixture)
+    the clients share a Mix(p_H, p_M, p_E) of the training split, of `mixture_size` scenes or the largest the
+    strata allow)."""
+    path = manifest_path(corpus, num_clients, alpha, seed, val_size, mixture, mixture_size)
     with file_lock(path.with_suffix(".lock")):
         if not path.exists():
             meta = metadata(corpus)
             manifest = build_manifest(meta, num_clients, None if alpha <= 0 else alpha, seed, val_size,
-                                      mixture=mixture, source=corpus.source)
+                                      mixture=mixture, source=corpus.source, mixture_size=mixture_size)
             write_manifest(manifest, path)
     return read_manifest(path)
 

@@ -39,6 +39,24 @@ def test_partition_then_stats_print_and_draw_the_manifest(tmp_path: Path, monkey
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temp file left beside it
 
 
+def test_partition_with_a_mixture_writes_its_own_manifest_not_the_plain_ones(tmp_path: Path,
+                                                                           monkeypatch: pytest.MonkeyPatch) -> None:
+    from fltp_flower.corpus import manifest_path
+
+    monkeypatch.setenv("FLTP_DATA_HOME", str(tmp_path / "home"))
+    runner = CliRunner()
+    args = ["data", "partition", "synthetic:tiny", "--clients", "2", "--alpha", "0", "--val-size", "12"]
+    assert runner.invoke(app, args).exit_code == 0
+    made = runner.invoke(app, [*args, "--mixture", "0,0.5,0.5", "--mixture-size", "10"])
+    assert made.exit_code == 0, made.output
+    corpus = open_corpus("synthetic:tiny")
+    plain = read_manifest(manifest_path(corpus, 2, 0.0, 0, 12))
+    mixed = read_manifest(manifest_path(corpus, 2, 0.0, 0, 12, (0.0, 0.5, 0.5), 10))
+    assert plain.mixture is None and len(mixed.train_ids) == 10 and mixed.mixture_size == 10
+    refused = runner.invoke(app, [*args, "--mixture-size", "10"])
+    assert refused.exit_code != 0 and "--mixture-size" in refused.output
+
+
 def test_train_central_then_evaluate_report_the_same_validation_metrics(tmp_path: Path,
                                                                         monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("FLTP_DATA_HOME", str(tmp_path / "home"))

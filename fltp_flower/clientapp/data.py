@@ -50,7 +50,7 @@ def load_client_data(node_config: dict[str, Any], cfg: RunConfig, run_id: int = 
     """The ClientData of this node, cached in this process by run, node config and data settings. A warm process
     (Ray actor, deploy/warm_clientapp.py) keeps it from message to message; a new run drops the others' data."""
     key = (run_id, tuple(sorted(node_config.items())), cfg.data, cfg.manifest, cfg.alpha, cfg.seed, cfg.val_size,
-           cfg.model, cfg.mixture)
+           cfg.model, cfg.mixture, cfg.mixture_size)
     if key in _LOADED:
         return _LOADED[key]
     for old in [k for k in _LOADED if k[0] != run_id]:
@@ -73,7 +73,7 @@ def load_client_data(node_config: dict[str, Any], cfg: RunConfig, run_id: int = 
         else:
             corpus = cached_corpus(cfg.data)
             manifest = ensure_manifest(corpus, int(node_config["num-partitions"]), cfg.alpha, cfg.seed, cfg.val_size,
-                                       cfg.mixture_tuple())
+                                       cfg.mixture_tuple(), cfg.mixture_scenes())
         if cid not in manifest.clients:
             raise ValueError(f"partition {cid} is not in the manifest (clients 0..{manifest.num_clients - 1})")
         seq_ids = list(manifest.clients[cid])

@@ -1,7 +1,8 @@
 """The partition manifest (SPEC §6): written once, read by simulation and deployment alike.
 
 JSON layout (version 1): {"version", "source": {"root", "kind", "preset", "seed"}, "seed", "alpha",
-"num_clients", "min_size", "mixture": null | [p_H, p_M, p_E], "clients": {"<id>": [seq ids]},
+"num_clients", "min_size", "mixture": null | [p_H, p_M, p_E], "mixture_size": null | scenes (optional),
+"clients": {"<id>": [seq ids]},
 "client_city": {"<id>": city}, "validation": {"E": [...], "M": [...], "H": [...]},
 "norm": {"fmin", "fmax", "s"}, "rank_edges": [10 floats]}.
 
@@ -65,6 +66,7 @@ class Manifest:
     norm: NormConstants
     rank_edges: np.ndarray
     mixture: tuple[float, float, float] | None = None
+    mixture_size: int | None = None  # scenes the mixture drew when fixed; None: the largest its shares allow
     min_size: int = 2
     version: int = MANIFEST_VERSION
     extra: dict[str, Any] = field(default_factory=dict)
@@ -83,6 +85,7 @@ class Manifest:
             "num_clients": self.num_clients,
             "min_size": self.min_size,
             "mixture": None if self.mixture is None else list(self.mixture),
+            "mixture_size": self.mixture_size,
             "clients": {str(c): list(ids) for c, ids in sorted(self.clients.items())},
             "client_city": {str(c): city for c, city in sorted(self.client_city.items())},
             "validation": {s: list(self.validation[s]) for s in STRATA},
@@ -169,6 +172,10 @@ def manifest_from_dict(data: Any, path: str | Path = "<manifest>") -> Manifest:
         isinstance(mixture, list) and len(mixture) == 3 and all(map(_is_num, mixture))
     ):
         raise DataError(path, f"'mixture' must be null or [p_H, p_M, p_E], got {mixture!r}")
+    mixture_size = data.get("mixture_size")  # absent in manifests written before the key existed
+    if mixture_size is not None and not (_is_int(mixture_size) and mixture_size > 0 and mixture is not None):
+        raise DataError(path, f"'mixture_size' must be null or a positive integer with a 'mixture', "
+                              f"got {mixture_size!r}")
     src = data["source"]
     try:
         if not isinstance(src, dict) or not isinstance(src.get("root"), str):
@@ -224,6 +231,7 @@ def manifest_from_dict(data: Any, path: str | Path = "<manifest>") -> Manifest:
         norm=norm,
         rank_edges=np.asarray(edges, float),
         mixture=None if mixture is None else tuple(float(p) for p in mixture),
+        mixture_size=mixture_size,
         min_size=data["min_size"],
         extra=extra,
     )
@@ -259,17 +267,21 @@ def build_manifest(
     min_size: int = 2,
     *,
     source: DataSource,
+    mixture_size: int | None = None,
 ) -> Manifest:
     """Partition a metadata table (all splits) into a manifest.
 
-    Steps: constants/edges from the 'train' rows; optional Mix(p_H, p_M, p_E) of the train rows; client
+    Steps: constants/edges from the 'train' rows; optional Mix(p_H, p_M, p_E) of the train rows (`mixture_size`
+    scenes, or the largest the strata allow when None); client
     partition of what remains; mixed validation set from the 'val' rows (`run_validation`). Sub-seeds derive
     from `seed`.
     """
     norm, edges = corpus_constants(meta)
     train = meta[meta["split"] == TRAIN_SPLIT]
     if mixture is not None:
-        train = apply_mixture(train, *mixture, seed=derive_seed(seed, _TAG_BUILD_MIXTURE))
+        train = apply_mixture(train, *mixture, seed=derive_seed(seed, _TAG_BUILD_MIXTURE), size=mixture_size)
+    elif mixture_size is not None:
+        raise ValueError(f"mixture_size={mixture_size} needs a mixture")
     clients = partition_clients(train, num_clients, alpha, derive_seed(seed, _TAG_BUILD_PARTITION), min_size)
     return Manifest(
         source=source,
@@ -282,5 +294,6 @@ def build_manifest(
         norm=norm,
         rank_edges=edges,
         mixture=None if mixture is None else tuple(map(float, mixture)),
+        mixture_size=mixture_size,
         min_size=min_size,
     )

@@ -81,7 +81,7 @@ def paper_rows(study: str, size: str) -> dict[str, PaperRow]:
                 cell = f"{method}/f2-{float(ours):g}"
                 out[cell] = PaperRow(f"{name} (f2 = {theirs}), round 250", *_UNCERTAINTY[(method, theirs)], _VAL)
         return out
-    if study == "mixture":
+    if study in ("mixture", "mixture-fixed"):
         return dict(_MIXTURE)
     if study == "f1":
         return dict(_F1)

@@ -135,6 +135,16 @@ def _mixture(size: str) -> list[tuple[str, dict[str, Any]]]:
                                         "mixture": f"{h:g},{m:g},{e:g}"}) for h, m, e in mixes]
 
 
+# The scenes every mix of `mixture` can draw from synthetic:medium's training strata at `small` (its most
+# constrained mixes, those with a 0.75 or 0.25 share of a stratum, allow 480; `fltp experiment report mixture`
+# lists each run's corpus), so that `mixture-fixed`'s mixes differ in make-up only.
+FIXED_MIXTURE_SCENES = {"small": 480}
+
+
+def _mixture_fixed(size: str) -> list[tuple[str, dict[str, Any]]]:
+    return [(name, {**cfg, "mixture-size": FIXED_MIXTURE_SCENES[size]}) for name, cfg in _mixture(size)]
+
+
 def _f1(size: str) -> list[tuple[str, dict[str, Any]]]:
     clients = CLIENTS.get(size, 4)
     return [(f"f1-{f:g}", {"strategy": "fltp-dr", "f1": f, "nu": max(1, int(f * clients) // 2)})
@@ -166,6 +176,10 @@ def _smoke(size: str) -> list[tuple[str, dict[str, Any]]]:
             ("centralized", {"kind": "central", "epochs": 1})]
 
 
+# the paper's claim "at a fixed p_H the rest on M is at least as good as on E"
+MIXTURE_PAIRS = (("mix-0.25-0.75-0", "mix-0.25-0-0.75"), ("mix-0.5-0.5-0", "mix-0.5-0-0.5"),
+                 ("mix-0.75-0.25-0", "mix-0.75-0-0.25"))
+
 STUDIES: dict[str, Study] = {s.name: s for s in (
     Study("fl-vs-local", "FLTP vs one client trained only on its own data vs centralized training on all of "
           "it, on the same validation set (paper Table 'Performance on Argoverse Validation Set')", _fl_vs_local,
@@ -176,9 +190,10 @@ STUDIES: dict[str, Study] = {s.name: s for s in (
     Study("uncertainty", "FLTP vs FLTP-NLL / FLTP-AU at two f2 (paper Table 'Performance on Argoverse "
           "Validation Set')", _uncertainty, "fltp", by_round=True),
     Study("mixture", "training mixture Mix(p_H, p_M, p_E) (paper Table 'Consolidated', Panel A)", _mixture,
-          "mix-0.25-0-0.75",  # the paper's claim "at a fixed p_H the rest on M is at least as good as on E":
-          pairs=(("mix-0.25-0.75-0", "mix-0.25-0-0.75"), ("mix-0.5-0.5-0", "mix-0.5-0-0.5"),
-                 ("mix-0.75-0.25-0", "mix-0.75-0-0.25"))),
+          "mix-0.25-0-0.75", pairs=MIXTURE_PAIRS),
+    Study("mixture-fixed", "the mixtures of `mixture`, each drawn at the same number of scenes (the most any mix "
+          "allows), so that they differ in make-up, not size", _mixture_fixed, "mix-0.25-0-0.75",
+          sizes=("small",), pairs=MIXTURE_PAIRS),
     Study("f1", "selection ratio f1 (Panel B)", _f1, "f1-0.1"),
     Study("nu", "balance ν of FLTP-DR (Panel C)", _nu, "nu-0"),
     Study("complexity-grid", "training complexity E / M / H / mixed, validated per stratum (paper Fig. "

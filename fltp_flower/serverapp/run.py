@@ -65,7 +65,8 @@ class RunState:
             corpus = open_corpus(manifest.source.root)
         else:
             corpus = open_corpus(cfg.data, progress=True)
-            manifest = ensure_manifest(corpus, num_clients, cfg.alpha, cfg.seed, cfg.val_size, cfg.mixture_tuple())
+            manifest = ensure_manifest(corpus, num_clients, cfg.alpha, cfg.seed, cfg.val_size, cfg.mixture_tuple(),
+                                       cfg.mixture_scenes())
         return cls(cfg, corpus, manifest, model_family(cfg.model))
 
 

@@ -60,6 +60,45 @@ def test_build_manifest_with_mixture() -> None:
     assert m.mixture == (0.5, 0.5, 0.0)
 
 
+def test_a_fixed_mixture_size_draws_that_many_and_the_largest_size_is_the_unfixed_draw() -> None:
+    from fltp_flower.data.partition import PartitionError
+
+    stratum_of = META.set_index("seq_id")["stratum"]
+    largest = build_manifest(META, 4, None, seed=1, val_size=30, mixture=(0.25, 0.75, 0.0), source=SOURCE)
+    size = len(largest.train_ids)
+    same = build_manifest(META, 4, None, seed=1, val_size=30, mixture=(0.25, 0.75, 0.0), source=SOURCE,
+                          mixture_size=size)
+    assert same.clients == largest.clients and same.mixture_size == size  # a cell at its largest size is reused
+    smaller = build_manifest(META, 4, None, seed=1, val_size=30, mixture=(0.25, 0.75, 0.0), source=SOURCE,
+                             mixture_size=size // 2)
+    counts = stratum_of.loc[smaller.train_ids].value_counts()
+    assert len(smaller.train_ids) == size // 2 and "E" not in counts
+    assert abs(counts["H"] - 0.25 * (size // 2)) <= 1 and abs(counts["M"] - 0.75 * (size // 2)) <= 1
+    assert smaller.validation == largest.validation  # the validation set does not depend on the mixture
+    with pytest.raises(PartitionError, match=f"mixture of {size + 1} scenes infeasible"):
+        build_manifest(META, 4, None, seed=1, val_size=30, mixture=(0.25, 0.75, 0.0), source=SOURCE,
+                       mixture_size=size + 1)
+    with pytest.raises(ValueError, match="needs a mixture"):
+        build_manifest(META, 4, None, seed=1, val_size=30, source=SOURCE, mixture_size=10)
+
+
+def test_mixture_size_round_trips_is_optional_in_older_files_and_checked(tmp_path: Path) -> None:
+    m = build_manifest(META, 4, None, seed=1, val_size=30, mixture=(0.5, 0.0, 0.5), source=SOURCE, mixture_size=99)
+    write_manifest(m, tmp_path / "m.json")
+    assert read_manifest(tmp_path / "m.json") == m and read_manifest(tmp_path / "m.json").mixture_size == 99
+    older = m.to_dict()
+    del older["mixture_size"]
+    (tmp_path / "old.json").write_text(json.dumps(older))
+    assert read_manifest(tmp_path / "old.json").mixture_size is None
+    for bad in (0, -3, 2.5, "99", True):
+        (tmp_path / "bad.json").write_text(json.dumps({**m.to_dict(), "mixture_size": bad}))
+        with pytest.raises(DataError, match="mixture_size"):
+            read_manifest(tmp_path / "bad.json")
+    (tmp_path / "bad.json").write_text(json.dumps({**m.to_dict(), "mixture": None}))
+    with pytest.raises(DataError, match="mixture_size"):
+        read_manifest(tmp_path / "bad.json")
+
+
 def test_manifest_round_trip(tmp_path: Path) -> None:
     m = build_manifest(META, 5, 0.1, seed=2, val_size=60, mixture=(0.25, 0.0, 0.75), source=SOURCE)
     path = tmp_path / "nested" / "manifest.json"
@@ -139,3 +178,17 @@ def test_run_config_mixture_parses_and_keys_its_own_manifest(tmp_path: Path) -> 
     mixed = manifest_path(corpus, 10, 0.5, 0, 60, (0.75, 0.25, 0.0))  # type: ignore[arg-type]
     assert plain != mixed and plain.parent == mixed.parent
     assert manifest_path(corpus, 10, 0.5, 0, 60, (0.75, 0.25, 0.0)) == mixed  # type: ignore[arg-type]
+    fixed = manifest_path(corpus, 10, 0.5, 0, 60, (0.75, 0.25, 0.0), 480)  # type: ignore[arg-type]
+    assert fixed not in (plain, mixed) and fixed.parent == mixed.parent
+
+
+def test_run_config_mixture_size_is_a_scene_count_only_with_a_mixture() -> None:
+    from fltp_flower.config import RunConfig
+
+    assert RunConfig().mixture_scenes() is None
+    assert RunConfig(mixture="0.5,0.5,0").mixture_scenes() is None  # 0: the largest the shares allow
+    assert RunConfig(mixture="0.5,0.5,0", mixture_size=480).mixture_scenes() == 480
+    assert RunConfig.from_flower({"mixture": "0.5,0.5,0", "mixture-size": 480}).mixture_scenes() == 480
+    for bad in (RunConfig(mixture_size=480), RunConfig(mixture="0.5,0.5,0", mixture_size=-1)):
+        with pytest.raises(ValueError, match="mixture-size"):
+            bad.mixture_scenes()

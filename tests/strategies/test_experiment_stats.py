@@ -46,6 +46,14 @@ def test_cell_key_changes_with_any_setting_and_the_seed() -> None:
                 Cell("a", {"strategy": "fltp", "lr": 0.003}, 12).key(0)}) == 4
 
 
+def test_mixture_fixed_is_mixture_at_one_corpus_size() -> None:
+    plain, fixed = get_study("mixture"), get_study("mixture-fixed")
+    assert fixed.sizes == ("small",) and fixed.pairs == plain.pairs and fixed.reference == plain.reference
+    for a, b in zip(plain.cells("small"), fixed.cells("small"), strict=True):
+        assert b.name == a.name and b.config == {**a.config, "mixture-size": 480} and b.clients == a.clients
+        assert b.key(1) != a.key(1)
+
+
 def test_reference_is_the_same_group_when_it_exists() -> None:
     sel = get_study("selection")
     names = [c.name for c in sel.cells("small")]
@@ -159,8 +167,8 @@ def test_a_studys_own_pairs_name_its_cells_and_are_paired_over_common_seeds() ->
 
 
 def test_paper_rows_cover_every_cell_of_the_studies_the_paper_reports() -> None:
-    for name in ("selection", "fl-vs-local", "uncertainty", "mixture", "f1", "nu"):
-        for size in ("small", "paper"):
+    for name in ("selection", "fl-vs-local", "uncertainty", "mixture", "mixture-fixed", "f1", "nu"):
+        for size in get_study(name).sizes:
             cells = {c.name for c in get_study(name).cells(size)} - ({"nu-2"} if size == "small" else set())
             assert cells <= set(paper_rows(name, size)), (name, size)
     assert paper_rows("nu", "small")["nu-1"] == paper_rows("nu", "paper")["nu-10"]  # ν by its share of k1
