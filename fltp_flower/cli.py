@@ -77,18 +77,22 @@ def partition(data: str = typer.Argument(..., help=DATA_HELP), clients: int = 10
     """Complexity-aware Dirichlet(alpha) partition (alpha <= 0: IID), written once as a manifest."""
     from fltp_flower.corpus import manifest_path, metadata, open_corpus
     from fltp_flower.data.manifest import build_manifest, write_manifest
+    from fltp_flower.data.partition import PartitionError
 
-    corpus = open_corpus(data, progress=True)
     mix = None if mixture is None else tuple(float(x) for x in mixture.split(","))
     if mix is not None and len(mix) != 3:
         _fail(f"--mixture needs three numbers p_H,p_M,p_E, got {mixture!r}")
     if mixture_size < 0 or (mixture_size and mix is None):
         _fail(f"--mixture-size must be 0 or a positive number of scenes with --mixture, got {mixture_size}")
     size = mixture_size or None
-    manifest = build_manifest(metadata(corpus), clients, None if alpha <= 0 else alpha, seed, val_size,
-                              mixture=mix, min_size=min_size, source=corpus.source,  # type: ignore[arg-type]
-                              mixture_size=size)
-    path = out or manifest_path(corpus, clients, alpha, seed, val_size, mix, size)  # type: ignore[arg-type]
+    corpus = open_corpus(data, progress=True)
+    try:
+        manifest = build_manifest(metadata(corpus), clients, None if alpha <= 0 else alpha, seed, val_size,
+                                  mixture=mix, min_size=min_size, source=corpus.source,  # type: ignore[arg-type]
+                                  mixture_size=size)
+    except PartitionError as exc:
+        _fail(f"cannot partition {data}: {exc}")
+    path = out or manifest_path(corpus, clients, alpha, seed, val_size, mix, size, min_size)  # type: ignore[arg-type]
     write_manifest(manifest, path)
     typer.echo(f"manifest: {path}")
     typer.echo(json.dumps({c: len(v) for c, v in manifest.clients.items()}))

@@ -118,10 +118,13 @@ def metadata(corpus: Corpus, strict: bool = False) -> pd.DataFrame:
 
 
 def manifest_path(corpus: Corpus, num_clients: int, alpha: float, seed: int, val_size: int,
-                  mixture: tuple[float, float, float] | None = None, mixture_size: int | None = None) -> Path:
+                  mixture: tuple[float, float, float] | None = None, mixture_size: int | None = None,
+                  min_size: int = 2) -> Path:
+    """Where the manifest of these settings is kept (`ensure_manifest` builds with min_size 2)."""
     tag = "iid" if alpha <= 0 else f"a{alpha:g}"
     mix = "" if mixture is None else "-mix" + "-".join(f"{x:g}" for x in mixture)
     mix += "" if mixture_size is None else f"-n{mixture_size}"
+    mix += "" if min_size == 2 else f"-m{min_size}"
     return corpus.work / "manifests" / f"c{num_clients}-{tag}-s{seed}-v{val_size}{mix}.json"
 
 

@@ -27,7 +27,7 @@ start)
   else
     git clone -q "$main" "$clone"
   fi
-  studies=${*:-"fl-vs-local complexity-grid beyond f1 nu uncertainty mixture mixture-fixed"}
+  studies=${*:-"fl-vs-local complexity-grid beyond f1 nu uncertainty mixture"}
   cd "$clone"
   export PYTHONPATH="$clone" FLWR_TELEMETRY_ENABLED=0 FLWR_DISABLE_UPDATE_CHECK=1 \
     FLWR_DISABLE_RUNTIME_DEPENDENCY_INSTALLATION=1 RAY_ACCEL_ENV_VAR_OVERRIDE_ON_ZERO=0 PATH="$venv/bin:$PATH"

@@ -55,6 +55,23 @@ def test_partition_with_a_mixture_writes_its_own_manifest_not_the_plain_ones(tmp
     assert plain.mixture is None and len(mixed.train_ids) == 10 and mixed.mixture_size == 10
     refused = runner.invoke(app, [*args, "--mixture-size", "10"])
     assert refused.exit_code != 0 and "--mixture-size" in refused.output
+    too_many = runner.invoke(app, [*args, "--mixture", "0,0.5,0.5", "--mixture-size", "100000"])
+    assert too_many.exit_code != 0 and "mixture of 100000 scenes infeasible" in too_many.output
+    assert "Traceback" not in too_many.output
+    fewer = runner.invoke(app, [*args, "--min-size", "3"])
+    assert fewer.exit_code == 0 and read_manifest(manifest_path(corpus, 2, 0.0, 0, 12)).min_size == 2  # own file
+
+
+def test_a_central_cell_with_a_mixture_trains_on_the_mixtures_manifest(tmp_path: Path,
+                                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    from fltp_flower.experiments.runner import Job, central_manifest
+    from fltp_flower.experiments.studies import Cell
+
+    monkeypatch.setenv("FLTP_DATA_HOME", str(tmp_path / "home"))
+    config = {"kind": "central", "epochs": 1, "data": "synthetic:tiny", "alpha": 0.5, "val-size": 12,
+              "mixture": "0,0.5,0.5", "mixture-size": 10}
+    manifest = read_manifest(central_manifest(Job(Cell("c", config, 2), 0, tmp_path / "c.csv")))
+    assert manifest.mixture == (0.0, 0.5, 0.5) and len(manifest.train_ids) == 10
 
 
 def test_train_central_then_evaluate_report_the_same_validation_metrics(tmp_path: Path,

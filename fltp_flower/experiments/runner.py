@@ -314,12 +314,16 @@ def copy_atomic(src: Path, dst: Path) -> None:
 
 def central_manifest(job: Job) -> Path:
     """The manifest of the federated cells of `job`'s seed (made, with its data, when missing)."""
+    from fltp_flower.config import RunConfig
     from fltp_flower.corpus import ensure_manifest, manifest_path, open_corpus
 
     c = job.cell.config
+    rc = RunConfig(mixture=str(c.get("mixture", "")), mixture_size=int(c.get("mixture-size", 0)))
+    settings = (job.cell.clients, float(c["alpha"]), job.seed, int(c["val-size"]), rc.mixture_tuple(),
+                rc.mixture_scenes())
     corpus = open_corpus(str(c["data"]))
-    ensure_manifest(corpus, job.cell.clients, float(c["alpha"]), job.seed, int(c["val-size"]))
-    return manifest_path(corpus, job.cell.clients, float(c["alpha"]), job.seed, int(c["val-size"]))
+    ensure_manifest(corpus, *settings)
+    return manifest_path(corpus, *settings)
 
 
 def run_central_job(job: Job, progress: Callable[[str], None], base_env: Mapping[str, str] | None,

@@ -135,9 +135,9 @@ def _mixture(size: str) -> list[tuple[str, dict[str, Any]]]:
                                         "mixture": f"{h:g},{m:g},{e:g}"}) for h, m, e in mixes]
 
 
-# The scenes every mix of `mixture` can draw from synthetic:medium's training strata at `small` (its most
-# constrained mixes, those with a 0.75 or 0.25 share of a stratum, allow 480; `fltp experiment report mixture`
-# lists each run's corpus), so that `mixture-fixed`'s mixes differ in make-up only.
+# The scenes every mix of `mixture` can draw from synthetic:medium's training strata (360 E / 480 M / 360 H) at
+# `small`: Mix(0.75, 0, 0.25), Mix(0.75, 0.25, 0) and Mix(0.25, 0, 0.75) allow 480 at most (`fltp experiment report
+# mixture` lists each run's corpus), so that `mixture-fixed`'s mixes differ in make-up only.
 FIXED_MIXTURE_SCENES = {"small": 480}
 
 
@@ -191,7 +191,7 @@ STUDIES: dict[str, Study] = {s.name: s for s in (
           "Validation Set')", _uncertainty, "fltp", by_round=True),
     Study("mixture", "training mixture Mix(p_H, p_M, p_E) (paper Table 'Consolidated', Panel A)", _mixture,
           "mix-0.25-0-0.75", pairs=MIXTURE_PAIRS),
-    Study("mixture-fixed", "the mixtures of `mixture`, each drawn at the same number of scenes (the most any mix "
+    Study("mixture-fixed", "the mixtures of `mixture`, each drawn at the same number of scenes (the most every mix "
           "allows), so that they differ in make-up, not size", _mixture_fixed, "mix-0.25-0-0.75",
           sizes=("small",), pairs=MIXTURE_PAIRS),
     Study("f1", "selection ratio f1 (Panel B)", _f1, "f1-0.1"),

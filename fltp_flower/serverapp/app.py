@@ -23,6 +23,7 @@ from fltp_flower.config import RunConfig, runs_home
 from fltp_flower.data.errors import DataError
 from fltp_flower.data.files import atomic_write_text
 from fltp_flower.data.manifest import read_manifest
+from fltp_flower.data.partition import PartitionError
 from fltp_flower.pretrained import load_init
 from fltp_flower.recording.mcap_log import RoundLog, copy_rounds, read_log
 from fltp_flower.recording.rerun_log import open_run_recorder
@@ -98,6 +99,12 @@ def main(grid: Grid, context: Context) -> None:
     """Run FLTP / FLTP-NLL / FLTP-AU / FLTP-DR (or a baseline) as the run config says."""
     run_config = dict(context.run_config)
     cfg = RunConfig.from_flower(run_config)
+    try:  # a malformed mixture or mixture-size, checked before anything is written or waited for
+        cfg.mixture_tuple()
+        cfg.mixture_scenes()
+    except ValueError as exc:
+        print(f"[fltp] cannot start: {exc}", flush=True)
+        return
     checkpoint, init = None, None
     if cfg.init and not cfg.resume:  # checked before anything is written or waited for
         try:
@@ -118,7 +125,11 @@ def main(grid: Grid, context: Context) -> None:
         atomic_write_text(out / "config.json", json.dumps({"run-config": run_config}, indent=2, default=str))
         print(f"[fltp] run {context.run_id}: outputs in {out}", flush=True)
     num_clients = wait_for_clients(grid, cfg)
-    state = RunState.create(cfg, num_clients)
+    try:
+        state = RunState.create(cfg, num_clients)
+    except PartitionError as exc:  # e.g. a mixture-size the strata cannot supply
+        print(f"[fltp] cannot start: {exc}", flush=True)
+        return
     val = evaluation_set(state)
     if checkpoint is not None and (out / "recording.rrd").exists():  # keep the killed run's recording
         os.replace(out / "recording.rrd", out / f"recording.until-round-{checkpoint['round']}.rrd")

@@ -105,3 +105,15 @@ def test_a_bad_init_file_is_refused_in_one_line_before_any_round(flower, tmp_pat
     assert "[ROUND" not in text
     after = set(flower.runs_home.glob("*")) if flower.runs_home.exists() else set()
     assert after == before  # nothing written
+
+
+def test_a_mixture_size_without_a_mixture_is_refused_in_one_line_before_anything_is_written(flower) -> None:
+    before = set(flower.runs_home.glob("*")) if flower.runs_home.exists() else set()
+    proc = subprocess.run(flower.command(2, **{**CONFIG, "mixture-size": 40}), env=flower.env, capture_output=True,
+                          text=True, timeout=600, check=False)
+    text = proc.stdout + proc.stderr
+    refusals = [line for line in text.splitlines() if "[fltp]" in line]
+    assert len(refusals) == 1 and refusals[0].startswith("[fltp] cannot start: run-config mixture-size"), text[-3000:]
+    assert "[ROUND" not in text
+    after = set(flower.runs_home.glob("*")) if flower.runs_home.exists() else set()
+    assert after == before  # nothing written
