@@ -1,0 +1,59 @@
+"""Do two round logs record the same run? Compares what a seed determines, topic by topic, bit for bit.
+
+    python scripts/same_runs.py A.mcap B.mcap [A2.mcap B2.mcap ...]
+
+For each pair it prints, per topic (/fl/clients, /fl/round/candidates, /fl/round/selection, /fl/round/train,
+/fl/round/eval): the messages compared and "same" or the first round that differs. Timings, log times and the
+run config are not compared (they differ between machines and code versions that set other keys). Exit status 1
+when any pair differs.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from fltp_flower.recording.mcap_log import read_log
+
+TOPICS = ("/fl/clients", "/fl/round/candidates", "/fl/round/selection", "/fl/round/train", "/fl/round/eval")
+VOLATILE = {"seconds", "wall_s", "time", "timing", "duration_s"}  # keys that are not a function of the seed
+
+
+def _strip(value: object) -> object:
+    if isinstance(value, dict):
+        return {k: _strip(v) for k, v in value.items() if k not in VOLATILE}
+    if isinstance(value, list):
+        return [_strip(v) for v in value]
+    return value
+
+
+def compare(a: Path, b: Path) -> bool:
+    """Print the per-topic comparison of logs `a` and `b`; True when every topic is the same."""
+    la, lb = read_log(a), read_log(b)
+    same = True
+    print(f"{a}\n{b}")
+    for topic in TOPICS:
+        ma, mb = [_strip(m) for m in la.get(topic, [])], [_strip(m) for m in lb.get(topic, [])]
+        diff = next((i for i, (x, y) in enumerate(zip(ma, mb)) if x != y), None)
+        if diff is None and len(ma) == len(mb):
+            print(f"  {topic:<22} {len(ma):>3} messages: same")
+            continue
+        same = False
+        where = f"message {diff} (round {ma[diff].get('round', '?')})" if diff is not None else "message count"
+        print(f"  {topic:<22} {len(ma):>3} / {len(mb)} messages: differ at {where}")
+    return same
+
+
+def main() -> None:
+    paths = [Path(p) for p in sys.argv[1:]]
+    if not paths or len(paths) % 2:
+        sys.exit(__doc__)
+    results = [compare(a, b) for a, b in zip(paths[::2], paths[1::2])]
+    print(f"{sum(results)} of {len(results)} pairs record the same run")
+    sys.exit(0 if all(results) else 1)
+
+
+if __name__ == "__main__":
+    main()
