@@ -27,10 +27,10 @@ from pathlib import Path
 import torch
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "benchmarks"))
+sys.path[:0] = [str(REPO), str(REPO / "benchmarks"), str(REPO / "deploy")]
 
 from bench_hivt_step import HIST, make_synthetic_batch
+from round_latency import round_latency
 
 from fltp_flower.flower_processes import (
     flower_env,
@@ -38,7 +38,7 @@ from fltp_flower.flower_processes import (
     simulation_command,
     stop_processes_with_home,
 )
-from fltp_flower.recording.mcap_log import iter_log, read_log
+from fltp_flower.recording.mcap_log import read_log
 from fltp_flower.training import to_device
 
 
@@ -76,15 +76,6 @@ def step_seconds(batch: dict, device: torch.device, steps: int) -> tuple[float, 
     return statistics.median(walls[1:]), first
 
 
-def round_seconds(mcap: Path) -> list[float]:
-    """Seconds of rounds 1..R: from the last message of round r-1 to the last of round r (log times)."""
-    last: dict[int, int] = {}
-    for _, log_time, body in iter_log(mcap):
-        r = int(body.get("round", 0))
-        last[r] = max(last.get(r, 0), log_time)
-    return [(last[r] - last[r - 1]) / 1e9 for r in sorted(last) if r >= 1 and r - 1 in last]
-
-
 def simulate(root: Path, name: str, nodes: int, rounds: int, gpu: bool) -> tuple[list[float], dict]:
     """A FLTP-DR simulation on synthetic:tiny; `gpu`: each ClientApp gets 1/nodes of the GPU, else CUDA is hidden."""
     base = {**os.environ, "FLTP_DATA_HOME": str(root / "data")}
@@ -101,7 +92,8 @@ def simulate(root: Path, name: str, nodes: int, rounds: int, gpu: bool) -> tuple
     finally:
         stop_processes_with_home(root / f"flwr-{name}")
     log = read_log(run / "rounds.mcap")
-    return round_seconds(run / "rounds.mcap"), log["/fl/round/eval"][-1]["metrics"]
+    seconds = [row["total_s"] for _, row in sorted(round_latency(run / "rounds.mcap")["rounds"].items())]
+    return seconds, log["/fl/round/eval"][-1]["metrics"]
 
 
 def main() -> None:

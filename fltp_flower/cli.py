@@ -75,16 +75,16 @@ def partition(data: str = typer.Argument(..., help=DATA_HELP), clients: int = 10
               mixture_size: int = typer.Option(0, help="scenes the mixture draws (0: the largest its shares allow)"),
               out: Path | None = typer.Option(None, "-o", help="manifest path (default: in the work folder)")) -> None:
     """Complexity-aware Dirichlet(alpha) partition (alpha <= 0: IID), written once as a manifest."""
+    from fltp_flower.config import RunConfig
     from fltp_flower.corpus import manifest_path, metadata, open_corpus
     from fltp_flower.data.manifest import build_manifest, write_manifest
     from fltp_flower.data.partition import PartitionError
 
-    mix = None if mixture is None else tuple(float(x) for x in mixture.split(","))
-    if mix is not None and len(mix) != 3:
-        _fail(f"--mixture needs three numbers p_H,p_M,p_E, got {mixture!r}")
-    if mixture_size < 0 or (mixture_size and mix is None):
-        _fail(f"--mixture-size must be 0 or a positive number of scenes with --mixture, got {mixture_size}")
-    size = mixture_size or None
+    try:  # the run config's own checks of the two keys
+        settings = RunConfig(mixture=mixture or "", mixture_size=mixture_size)
+        mix, size = settings.mixture_tuple(), settings.mixture_scenes()
+    except ValueError as exc:
+        _fail(f"--mixture / --mixture-size: {exc}")
     corpus = open_corpus(data, progress=True)
     try:
         manifest = build_manifest(metadata(corpus), clients, None if alpha <= 0 else alpha, seed, val_size,

@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from fltp_flower.recording.mcap_log import read_log
 
 TOPICS = ("/fl/clients", "/fl/round/candidates", "/fl/round/selection", "/fl/round/train", "/fl/round/eval")
-VOLATILE = {"seconds", "wall_s", "time", "timing", "duration_s"}  # keys that are not a function of the seed
+VOLATILE = {"duration_s"}  # a client's training time (/fl/round/train): the one key of these topics not set by the seed
 
 
 def _strip(value: object) -> object:
