@@ -10,6 +10,7 @@ import pytest
 
 from fltp_flower.data.synthetic import CITIES, CITY_STYLES, city_network, generate_scenes
 from fltp_flower.data.synthetic import traffic as T
+from fltp_flower.data.synthetic.bodies import PEDESTRIAN_RADIUS
 from fltp_flower.data.synthetic.conflicts import conflicts_of
 from fltp_flower.data.synthetic.windows import SWITCH_STRIDE
 
@@ -51,8 +52,7 @@ def run(request):
     net, style = city_network(city), CITY_STYLES[city]
     rng = np.random.default_rng(3)
     cfg = T.SimConfig(warmup_s=5.0, record_s=25.0, max_vehicles=600, density=20.0, inflow=0.2, parked_share=0.5)
-    traffic = T._Traffic(net, style, cfg, rng)
-    peds = T.Pedestrians(net, style.pedestrians_per_sidewalk, rng, first_uid=PED_UID)
+    traffic, peds = T.start_traffic(net, style, cfg, rng)
     steps = []
     for _ in range(250):
         traffic.step(peds)
@@ -210,8 +210,7 @@ def test_vehicles_that_give_way_enter_only_into_a_gap(city):
     net, style = city_network(city), CITY_STYLES[city]
     rng = np.random.default_rng(11)
     cfg = T.SimConfig(warmup_s=5.0, record_s=30.0, max_vehicles=600, density=20.0, inflow=0.25)
-    traffic = T._Traffic(net, style, cfg, rng)
-    peds = T.Pedestrians(net, style.pedestrians_per_sidewalk, rng, first_uid=PED_UID)
+    traffic, peds = T.start_traffic(net, style, cfg, rng)
     table = conflicts_of(net)
     rows = np.flatnonzero(table.yields)
     line = table.enter[rows] - T.HALF - T.ZONE_MARGIN
@@ -229,3 +228,77 @@ def test_vehicles_that_give_way_enter_only_into_a_gap(city):
             short += n * bool(tta[k] < 2.0)
     assert entered >= 10
     assert short <= 0.05 * entered
+
+
+# --------------------------------------------------------------------------- a walker on a parked car (issue 29)
+def _walker_onto_parked_car(traffic: T._Traffic, peds: T.Pedestrians) -> int:
+    """Move walker 0 to the sidewalk point nearest a parked car, inside the car's box; return that car's slot."""
+    parked = np.flatnonzero(traffic.active & traffic.parked)
+    seg = np.flatnonzero(peds.crossing < 0)
+    a, b = peds.start[seg], peds.end[seg]
+    best = (np.inf, -1, -1, 0.0)
+    for car in parked:
+        t = np.clip(np.einsum("ij,ij->i", traffic.xy[car] - a, b - a) / peds.length[seg] ** 2, 0.0, 1.0)
+        d = np.linalg.norm(a + t[:, None] * (b - a) - traffic.xy[car], axis=1)
+        k = int(np.argmin(d))
+        if d[k] < best[0]:
+            best = (float(d[k]), int(car), int(seg[k]), float(t[k] * peds.length[seg[k]]))
+    dist, car, edge, s = best
+    assert dist < T.VEHICLE_WIDTH / 2 + PEDESTRIAN_RADIUS, f"no parked car within reach of a sidewalk ({dist:.2f} m)"
+    peds.edge[0], peds.s[0], peds.pause[0] = edge, s, 100.0  # and it stands there
+    peds._before = (peds.edge.copy(), peds.s.copy(), peds.sign.copy())
+    return car
+
+
+@pytest.fixture()
+def walker_on_car():
+    net, style = city_network("SUBURB"), CITY_STYLES["SUBURB"]
+    cfg = T.SimConfig(warmup_s=1.0, record_s=1.0, max_vehicles=300, density=10.0, inflow=0.1, parked_share=0.9)
+    traffic = T._Traffic(net, style, cfg, np.random.default_rng(5))
+    peds = T.Pedestrians(net, 1.0, np.random.default_rng(6), first_uid=PED_UID)
+    car = _walker_onto_parked_car(traffic, peds)
+    assert T._Traffic._overlap_keys(traffic, traffic.xy, traffic.heading, peds.positions()).shape[0] > 0
+    return traffic, peds, car
+
+
+def test_an_initial_overlap_with_a_walker_is_named_not_a_hang(walker_on_car):
+    """The case of the hung `large` chunk: before the first step a walker stands on a parked car. Putting bodies
+    back cannot remove that overlap; the step says so (step, bodies) instead of looping for ever."""
+    traffic, peds, car = walker_on_car
+    with pytest.raises(T.UnresolvedOverlap, match=rf"step 0: bodies {car}-{traffic.slots}\b"):
+        traffic.step(peds)
+
+
+def test_the_start_leaves_out_a_vehicle_standing_on_a_walker(walker_on_car):
+    traffic, peds, car = walker_on_car
+    live_before = int(traffic.active.sum())
+    traffic.leave_out_overlapping(peds.positions())
+    assert not traffic.active[car] and int(traffic.active.sum()) == live_before - 1  # that car alone
+    for _ in range(20):
+        traffic.step(peds)
+        assert traffic.pairs.shape[0] == 0  # the guarantee holds from the first step on
+
+
+def test_the_chunk_that_hung_large_completes():
+    """`large`, seed 0, chunk SUBURB/train/5: its third simulation run starts with a pedestrian on a parked car
+    (it hung `fltp data generate --preset large` at 25 of 48 chunks)."""
+    from fltp_flower.data.synthetic.generate import chunk_scenes, plan_chunks
+    from fltp_flower.data.synthetic.presets import get_preset
+
+    spec = plan_chunks(get_preset("large"), 0)[25]
+    assert (spec.city, spec.split, spec.index) == ("SUBURB", "train", 5)
+    left_out: list[int] = []
+    original = T._Traffic.leave_out_overlapping
+
+    def counting(self, peds_xy):
+        before = int(self.active.sum())
+        original(self, peds_xy)
+        left_out.append(before - int(self.active.sum()))
+
+    T._Traffic.leave_out_overlapping = counting
+    try:
+        scenes = chunk_scenes(spec, with_lanes=False)
+    finally:
+        T._Traffic.leave_out_overlapping = original
+    assert len(scenes) == spec.n
+    assert left_out[-1] >= 1  # the walker's car was left out at the start (not put back for ever)

@@ -25,7 +25,7 @@ from fltp_flower.data.scene import Scene
 from fltp_flower.data.synthetic.cities import CITIES, CITY_STYLES, city_network
 from fltp_flower.data.synthetic.fingerprint import dataset_digest
 from fltp_flower.data.synthetic.presets import Preset, get_preset
-from fltp_flower.data.synthetic.traffic import SimConfig, simulate
+from fltp_flower.data.synthetic.traffic import SimConfig, UnresolvedOverlap, simulate
 from fltp_flower.data.synthetic.windows import SceneCutter
 
 GENERATOR_VERSION = "2"  # city version 2: tracker noise, interaction, curved roads, parked cars
@@ -148,7 +148,13 @@ def chunk_scenes(spec: ChunkSpec, with_lanes: bool = True, noise: bool = True,
             inflow=float(rng.uniform(*style.inflow_per_entry)),
             parked_share=float(rng.uniform(*style.parked_share)),
         )
-        record, holds = simulate(net, style, cfg, rng, with_holds=True)
+        try:
+            record, holds = simulate(net, style, cfg, rng, with_holds=True)
+        except UnresolvedOverlap as error:
+            raise UnresolvedOverlap(
+                f"synthetic seed {spec.seed}, chunk {spec.city}/{spec.split}/{spec.index} (simulation run {run}), "
+                f"{error}"
+            ) from None
         offset = 1000.0 * (1 + 100 * SPLITS.index(spec.split) + spec.index) + 200.0 * run
         cutter = SceneCutter(
             net, vector_map, record, record.num_vehicles, rng, time_offset=offset, with_lanes=with_lanes,
@@ -282,13 +288,16 @@ def _write_dataset(root: Path, spec: Preset, seed: int, workers: int, progress: 
         from tqdm import tqdm
 
         bar = tqdm(total=len(jobs), desc=f"synthetic {preset}", unit="chunk")
-    if workers > 1:
-        methods = multiprocessing.get_all_start_methods()
-        context = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
-        with context.Pool(min(workers, len(jobs))) as pool:
-            results = list(_tracked(pool.imap(_write_chunk, jobs), bar))
-    else:
-        results = list(_tracked(map(_write_chunk, jobs), bar))
+    try:
+        if workers > 1:
+            methods = multiprocessing.get_all_start_methods()
+            context = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
+            with context.Pool(min(workers, len(jobs))) as pool:
+                results = list(_tracked(pool.imap(_write_chunk, jobs), bar))
+        else:
+            results = list(_tracked(map(_write_chunk, jobs), bar))
+    except UnresolvedOverlap as error:  # the dataset stays incomplete (no synthetic.json): named, not hung
+        raise UnresolvedOverlap(f"synthetic preset {preset!r} at {root}: {error}") from None
     if bar is not None:
         bar.close()
     for city, split, n in results:

@@ -106,6 +106,10 @@ def _csr(rows_of_lane: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return rows_of_lane[present], np.cumsum(count) - count, count
 
 
+class UnresolvedOverlap(RuntimeError):
+    """The no-overlap guarantee met an overlap that putting bodies back cannot remove (a simulator bug)."""
+
+
 class _Traffic:
     """Mutable simulation state; arrays of length V (vehicle slots)."""
 
@@ -225,14 +229,20 @@ class _Traffic:
         self._new_drivers(pslots)
         self._park(pslots, parked)
         self.heading = self._tangent_heading()
+        self.leave_out_overlapping(np.zeros((0, 2)))
+
+    def leave_out_overlapping(self, peds_xy: np.ndarray) -> None:
+        """Leave out (deactivate) one vehicle of an overlapping pair, with the pedestrians standing at
+        `peds_xy` (Q, 2), until no pair is left: the state the first step starts from has none, which is what
+        lets `_guarantee` end. Draws nothing from the rng; with no overlap it changes nothing."""
         xy = self.positions()
-        pairs = self._overlap_keys(xy, self.heading, np.zeros((0, 2)))
-        while pairs.shape[0]:  # leave out one vehicle of an overlapping pair until none is left
-            first = pairs[:1] // self.slots
+        pairs = self._overlap_keys(xy, self.heading, peds_xy)
+        while pairs.shape[0]:  # each pass deactivates a live vehicle (the lower index of a pair is a vehicle)
+            first = pairs[:1] // (self.slots + peds_xy.shape[0])
             self.active[first] = False
             self.uid[first] = -1
             self.slot_taken[self.kerb[first]] = False
-            pairs = self._overlap_keys(xy, self.heading, np.zeros((0, 2)))
+            pairs = self._overlap_keys(xy, self.heading, peds_xy)
         self.pairs = pairs  # overlapping pairs of the current state (kept empty from the first step on)
         self.xy = self.positions()  # positions of the current state (updated by every step)
 
@@ -539,10 +549,13 @@ class _Traffic:
         self.step_count += 1
 
     def _guarantee(self, before: dict[str, np.ndarray], old_xy: np.ndarray, peds: Pedestrians) -> None:
-        """Put back every body of a new overlapping pair (standing where it was) until no pair is new; the
-        state before the step had only `self.pairs`, so this ends at the latest with every body put back."""
+        """Put back every body of a new overlapping pair (standing where it was) until no pair is new. The
+        state before the step had only `self.pairs`, so every pass puts back at least one body not yet put
+        back, and this ends at the latest with every body put back; a pass that finds only bodies already put
+        back (an overlap the state before the step had, unrecorded) raises `UnresolvedOverlap` at once."""
         v = self.slots
         n = v + peds.count
+        held = np.zeros(n, bool)
         while True:
             xy = self.positions()
             motion = xy - old_xy
@@ -559,6 +572,13 @@ class _Traffic:
                 self.xy = xy
                 return
             members = np.unique(np.concatenate([new // n, new % n]))
+            if held[members].all():
+                pairs_text = ", ".join(f"{int(k // n)}-{int(k % n)}" for k in new[:5])
+                raise UnresolvedOverlap(
+                    f"step {self.step_count}: bodies {pairs_text} (vehicle slots < {v}, then pedestrians) "
+                    "overlap although each was put back where it stood before the step"
+                )
+            held[members] = True
             self.holds += int(members.shape[0])
             cars, walkers = members[members < v], members[members >= v] - v
             for name in self._STATE:
@@ -717,12 +737,22 @@ class _Traffic:
         return np.where(self.active & ~self.parked, self.lane, -1)
 
 
+def start_traffic(
+    net: RoadNetwork, style: CityStyle, cfg: SimConfig, rng: np.random.Generator
+) -> tuple[_Traffic, Pedestrians]:
+    """The initial vehicles and pedestrians, with no two bodies overlapping: a vehicle on a walker's spot (a
+    parked car on a sidewalk's edge, say) is left out."""
+    traffic = _Traffic(net, style, cfg, rng)
+    peds = Pedestrians(net, style.pedestrians_per_sidewalk, rng, first_uid=10**9)
+    traffic.leave_out_overlapping(peds.positions())
+    return traffic, peds
+
+
 def simulate(net: RoadNetwork, style: CityStyle, cfg: SimConfig, rng: np.random.Generator,
              with_holds: bool = False) -> SimRecord | tuple[SimRecord, int]:
     """Run warm-up then record every step (10 Hz) for `cfg.record_s` seconds; with `with_holds` also the
     number of bodies put back to prevent an overlap."""
-    traffic = _Traffic(net, style, cfg, rng)
-    peds = Pedestrians(net, style.pedestrians_per_sidewalk, rng, first_uid=10**9)
+    traffic, peds = start_traffic(net, style, cfg, rng)
     for _ in range(round(cfg.warmup_s / DT)):
         traffic.step(peds)
     steps = round(cfg.record_s / DT)
