@@ -99,16 +99,49 @@ def scene_view_from_sample(sample: Mapping[str, Any], stratum: str) -> dict[str,
     }
 
 
+JUNCTION_REACH_M = 3.0  # a focal future this close to an intersection lane point drives through the junction
+
+
+def through_junction(sample: Mapping[str, Any]) -> bool:
+    """Whether the focal agent's ground-truth future (steps 20..49, valid ones) passes within
+    JUNCTION_REACH_M of a point of an intersection lane, from a HiVT or HPNet feature sample."""
+    target = int(sample["agent_index"])
+    if "positions" in sample:  # HiVT: lane vectors with their start points, one flag per vector
+        future = np.asarray(sample["positions"], np.float64)[target, HIST:]
+        future = future[~np.asarray(sample["padding_mask"], bool)[target, HIST:]]
+        flag = np.asarray(sample["is_intersections"], bool).reshape(-1)
+        start = np.asarray(sample["lane_positions"], np.float64).reshape(-1, 2)[flag]
+        points = np.concatenate([start, start + np.asarray(sample["lane_vectors"], np.float64).reshape(-1, 2)[flag]])
+    else:  # HPNet: centerline vector midpoints, flagged through their lane
+        future = np.asarray(sample["agent_position"], np.float64)[target, HIST:]
+        future = future[np.asarray(sample["agent_visible_mask"], bool)[target, HIST:]]
+        lane = np.asarray(sample["centerline_to_lane_edge_index"])[1]
+        flag = np.asarray(sample["lane_is_intersection"], bool)[lane]
+        points = np.asarray(sample["centerline_position"], np.float64).reshape(-1, 2)[flag]
+    if future.shape[0] == 0 or points.shape[0] == 0:
+        return False
+    gaps = np.linalg.norm(future[:, None] - points[None], axis=2)  # (F, P)
+    return bool(gaps.min() <= JUNCTION_REACH_M)
+
+
 def pick_scenes(
     val_samples: Sequence[Mapping[str, Any]], strata: Sequence[str], count: int, seed: int
 ) -> list[int]:
-    """`count` indices into `val_samples`, taken in turn from E, M, H (each stratum shuffled by `seed`), so
-    the set spans the strata; fewer when there are fewer samples. Same inputs -> same indices."""
+    """`count` indices into `val_samples`, taken in turn from H, M, E (each stratum shuffled by `seed`), so
+    the set spans the strata and the recording opens on a Hard scene; the first Hard scene whose focal agent
+    drives through a junction (`through_junction`), if any, comes first. Fewer when there are fewer samples.
+    Same inputs -> same indices."""
     if len(strata) != len(val_samples):
         raise ValueError(f"{len(strata)} strata for {len(val_samples)} samples")
     rng = np.random.default_rng(seed)
     queues = [list(rng.permutation([i for i, s in enumerate(strata) if s == st])) for st in STRATA]
     queues.append(list(rng.permutation([i for i, s in enumerate(strata) if s not in STRATA])))
+    queues = [queues[2], queues[1], queues[0], queues[3]]  # H, M, E, then unlabelled
+    hard = queues[0]
+    junction = next((i for i in hard if through_junction(val_samples[i])), None) if count else None
+    if junction is not None:
+        hard.remove(junction)
+        hard.insert(0, junction)
     picked: list[int] = []
     while len(picked) < count and any(queues):
         for q in queues:

@@ -13,6 +13,7 @@ import pytest
 import torch
 
 from fltp_flower.recording.rerun_blueprint import MODE_COLORS, metric_path, scene_path
+from fltp_flower.recording.rerun_scenes import through_junction
 from fltp_flower.recording.rerun_log import (
     RerunRecorder,
     ellipse_strips,
@@ -129,12 +130,41 @@ def test_ellipse_axes_follow_the_target_heading() -> None:
     np.testing.assert_allclose(ring[0, 0], ring[0, -1], atol=1e-12)
 
 
-def test_pick_scenes_is_seeded_and_spans_the_strata() -> None:
+def _straight_sample(seq_id: int, junction_at: float | None) -> dict:
+    """A HiVT-like sample: the focal agent drives along x from -19 m to +30 m; one lane vector of 1 m starts at
+    (junction_at, 10) (far from the path) or, when `junction_at` is set, at (junction_at, 0.5) and is flagged
+    as an intersection lane."""
+    pos = np.zeros((1, 50, 2))
+    pos[0, :, 0] = np.arange(50) - 19.0
+    x = 100.0 if junction_at is None else junction_at
+    y = 10.0 if junction_at is None else 0.5
+    return {
+        "seq_id": str(seq_id), "agent_index": 0, "positions": pos, "padding_mask": np.zeros((1, 50), bool),
+        "lane_positions": np.array([[x, y]]), "lane_vectors": np.array([[1.0, 0.0]]),
+        "is_intersections": np.array([junction_at is not None], np.uint8),
+    }
+
+
+def test_through_junction_reads_the_focal_future_and_the_intersection_flags() -> None:
+    assert through_junction(_straight_sample(0, 12.0))  # ahead on the path, 0.5 m aside
+    assert not through_junction(_straight_sample(0, None))
+    assert not through_junction(_straight_sample(0, -10.0))  # behind: on the history, not the future
+    unflagged = _straight_sample(0, 12.0) | {"is_intersections": np.array([0], np.uint8)}
+    assert not through_junction(unflagged)
+
+
+def test_pick_scenes_is_seeded_spans_the_strata_and_opens_on_a_hard_junction() -> None:
     strata = ["E"] * 5 + ["M"] * 5 + ["H"] * 5
-    samples = [{"seq_id": str(i)} for i in range(15)]
+    samples = [_straight_sample(i, None) for i in range(15)]
     picked = pick_scenes(samples, strata, 6, seed=3)
     assert picked == pick_scenes(samples, strata, 6, seed=3)
-    assert [strata[i] for i in picked] == ["E", "M", "H", "E", "M", "H"]
+    assert [strata[i] for i in picked] == ["H", "M", "E", "H", "M", "E"]
+    for junction in (10, 14):  # whichever Hard scene drives through a junction is the first one recorded
+        with_one = [*samples[:junction], _straight_sample(junction, 12.0), *samples[junction + 1 :]]
+        first = pick_scenes(with_one, strata, 6, seed=3)
+        assert first[0] == junction
+        assert [strata[i] for i in first] == ["H", "M", "E", "H", "M", "E"]
+        assert first[1:3] == picked[1:3]  # the other strata's choice is unchanged
     assert len(set(picked)) == 6
     assert any(pick_scenes(samples, strata, 6, seed=s) != picked for s in range(4, 10))
     assert sorted(pick_scenes(samples[:4], strata[:4], 10, seed=0)) == [0, 1, 2, 3]
