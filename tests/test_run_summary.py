@@ -15,7 +15,7 @@ def _metrics(ade: float) -> dict[str, float]:
 def test_summary_puts_constant_velocity_beside_every_round(tmp_path: Path) -> None:
     out = tmp_path / "run"
     with RoundLog(out / "rounds.mcap") as log:
-        log.log("/fl/run", {"config": {"strategy": "fltp-dr", "model": "hivt-64", "val-size": 60, "init": ""},
+        log.log("/fl/run", {"config": {"strategy": "fltp-dr", "model": "hivt-64", "val-size": 60, "init": "", "nu": 1},
                             "versions": {}, "seed": 4})
         log.log("/fl/clients", {"clients": [{"id": c, "num_examples": 9, "kappa_mean": 1.0, "city": "MIA"}
                                             for c in range(10)]})
@@ -37,8 +37,14 @@ def test_summary_puts_constant_velocity_beside_every_round(tmp_path: Path) -> No
     assert lines[4].endswith("7 top-complexity, 2 top-loss, 5 top-loss")
     assert lines[5] == ("[fltp] after round 2 the model beats constant velocity: minADE 3.250 m vs 4.500 m, "
                         "minFDE 6.500 m vs 9.250 m")
-    assert lines[6] == f"[fltp] open the recording: fltp viz open {out}"
-    assert lines[7] == f"[fltp] plot the curves:    fltp viz curves {out} -o {out / 'curves.png'}"
+    assert lines[6] == ("[fltp] over rounds 1-2 the global model improved: minADE 9.500 -> 3.250 m (-6.250, -66 %), "
+                        "minFDE 19.000 -> 6.500 m (-12.500, -66 %)")
+    # the repeated choices, explained: 7 by complexity and 5 by loss in both rounds (1 and 2 took turns)
+    assert lines[7].startswith("[fltp] client 7 was chosen by top-complexity in all 2 rounds: ")
+    assert "reported once and does not change" in lines[7] and "nu = 1 pick(s)" in lines[7]
+    assert lines[8].startswith("[fltp] client 5 was chosen by top-loss in all 2 rounds: its loss")
+    assert lines[9] == f"[fltp] open the recording: fltp viz open {out}"
+    assert lines[10] == f"[fltp] plot the curves:    fltp viz curves {out} -o {out / 'curves.png'}"
 
 
 def test_summary_without_a_baseline_or_evaluation(tmp_path: Path) -> None:

@@ -47,6 +47,44 @@ def run_summary(log: Mapping[str, Sequence[Mapping[str, Any]]], out: Path) -> st
         lines.append(f"[fltp] after round {last} the model {verdict} constant velocity: minADE {model_ade:.3f} m "
                      f"vs {cv_ade:.3f} m, minFDE {float(evals[last]['minFDE']):.3f} m vs "
                      f"{float(cv['cv/minFDE']):.3f} m")
+    if last is not None and 0 in evals and "minADE" in evals[0]:
+        lines.append(_progress_line(evals[0], evals[last], last))
+    lines += _repeat_lines(rules, config)
     lines += [f"[fltp] open the recording: fltp viz open {out}",
               f"[fltp] plot the curves:    fltp viz curves {out} -o {out / 'curves.png'}"]
     return "\n".join(lines)
+
+
+def _progress_line(first: Mapping[str, float], last: Mapping[str, float], last_round: int) -> str:
+    """How the global model moved between round 0 and the last evaluated round."""
+    parts = []
+    for key in ("minADE", "minFDE"):
+        a, b = float(first[key]), float(last[key])
+        parts.append(f"{key} {a:.3f} -> {b:.3f} m ({b - a:+.3f}, {100 * (b - a) / a:+.0f} %)" if a else key)
+    verb = "improved" if float(last["minADE"]) < float(first["minADE"]) else "did not improve"
+    return f"[fltp] over rounds 1-{last_round} the global model {verb}: " + ", ".join(parts)
+
+
+_WHY = {
+    "top-complexity": "a client's mean scene complexity κ̄_c is reported once and does not change, so the "
+                      "nu = {nu} pick(s) by complexity take the same vehicle(s) every round",
+    "top-loss": "its loss under the global model stayed among the largest of the queried clients",
+    "top-nll": "its NLL under the global model stayed among the largest of the candidates",
+}
+
+
+def _repeat_lines(rules: Mapping[int, Sequence[Mapping[str, Any]]], config: Mapping[str, Any]) -> list[str]:
+    """One line per (rule, client) where the rule chose that client in every round with a selection (>= 2
+    rounds), with the reason where the rule explains it."""
+    rounds = sorted(rules)
+    if len(rounds) < 2:
+        return []
+    lines = []
+    seen: list[str] = [x["rule"] for r in rounds for x in rules[r]]
+    for rule in dict.fromkeys(seen):
+        per_round = [{int(x["id"]) for x in rules[r] if x["rule"] == rule} for r in rounds]
+        for client in sorted(set.intersection(*per_round)):
+            why = _WHY.get(rule, "").format(nu=config.get("nu", "?"))
+            lines.append(f"[fltp] client {client} was chosen by {rule} in all {len(rounds)} rounds"
+                         + (f": {why}" if why else ""))
+    return lines
