@@ -17,6 +17,7 @@ import pandas as pd
 from scipy import stats
 
 from fltp_flower.data.files import atomic_write_text
+from fltp_flower.experiments.diagnostics import overlap_table, spread_table
 from fltp_flower.experiments.paper import PaperRow, paper_rows
 from fltp_flower.experiments.runner import Job, jobs
 from fltp_flower.experiments.studies import Study
@@ -315,6 +316,20 @@ def _corpus_section(corpora: list[tuple[str, int, pd.DataFrame]], order: list[st
              "name."), "", _markdown(table), ""]
 
 
+def _selection_section(runs: list[tuple[str, int, pd.DataFrame]], order: list[str]) -> list[str]:
+    """The selection diagnostics (`diagnostics.py`): whom each rule trained, and how much two rules overlap."""
+    spread, overlap = spread_table(runs, order), overlap_table(runs, order)
+    if spread.empty:
+        return []
+    lines = [("Whom each run trained, per seed (rounds ≥ 1 of `/fl/round/selection`): the distinct clients trained "
+              "and the largest share of rounds one client trained in."), "", _markdown(spread), ""]
+    if not overlap.empty:
+        lines += [("How much two cells of the same group train the same vehicles: per seed, the mean over rounds of "
+                   "the Jaccard index |A ∩ B| / |A ∪ B| of their selected sets (1 = the same clients every round)."),
+                  "", _markdown(overlap), ""]
+    return lines
+
+
 def _markdown(df: pd.DataFrame) -> str:
     cols = list(df.columns)
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
@@ -430,6 +445,7 @@ def write_report(study: Study, size: str, seeds: list[int] | None, root: Path) -
         *_contender_section(study, final, order),
         *_pairs_section(study, final),
         *_corpus_section([(j.cell.name, j.seed, loaded[j.log].clients) for j in federated], order),
+        *_selection_section([(j.cell.name, j.seed, loaded[j.log].selection) for j in federated], order),
         *_cost_section([(j.cell.name, j.seed, loaded[j.log].timing) for j in federated], order),
         *_paper_section(study, size, final, order),
         "Figures: " + ", ".join(f"[{f}]({f})" for f in figures), "",
