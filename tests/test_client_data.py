@@ -44,3 +44,14 @@ def test_own_data_folder_features_match_the_scenes_and_skip_the_bad_file(vehicle
     np.testing.assert_allclose(got, want[np.lexsort(want.T[::-1])])
     report = (open_corpus(str(vehicle_dir)).work / "ingest-report.txt").read_text()
     assert "broken.csv" in report
+
+
+def test_query_sample_is_fixed_per_client_and_covers_all_when_large() -> None:
+    from fltp_flower.clientapp.app import query_sample
+
+    a = query_sample(40, 8, seed=1, client_id=3)
+    assert a is not None and a.shape == (8,) and np.all(np.diff(a) > 0) and a.max() < 40
+    assert np.array_equal(a, query_sample(40, 8, seed=1, client_id=3))  # every round the same scenes
+    assert not np.array_equal(a, query_sample(40, 8, seed=1, client_id=4))
+    assert not np.array_equal(a, query_sample(40, 8, seed=2, client_id=3))
+    assert query_sample(40, 0, 1, 3) is None and query_sample(40, 40, 1, 3) is None  # all scenes

@@ -47,6 +47,16 @@ def client_seed(seed: int, server_round: int, client_id: int) -> int:
     return int(np.random.SeedSequence([seed, server_round, client_id]).generate_state(1)[0])
 
 
+def query_sample(num_scenes: int, size: int, seed: int, client_id: int) -> np.ndarray | None:
+    """The scenes (sorted indices) a client's selection values are computed on when `loss-sample` = `size` > 0:
+    the same seeded draw of min(size, K_c) scenes in every round, a pure function of (run seed, client id).
+    None (all scenes) when `size` <= 0 or covers them all."""
+    if size <= 0 or size >= num_scenes:
+        return None
+    rng = np.random.default_rng(np.random.SeedSequence([seed, client_id, 0x5A4D]))
+    return np.sort(rng.choice(num_scenes, size=size, replace=False))
+
+
 @app.query("describe")
 @injectable("describe")  # test-only fault injection (no-op without a `fault` node-config key)
 def describe(msg: Message, context: Context) -> Message:
@@ -74,7 +84,9 @@ def values(msg: Message, context: Context) -> Message:
     """The asked selection values (nll, au, loss) of the sent global model over this client's scenes."""
     cfg, data = _setup(context)
     keys = [k for k in str(msg.content["config"][P.KEYS]).split(",") if k]
-    got = selection_values(data.family, _model(data, cfg, msg), data.samples, cfg.batch_size)
+    picked = query_sample(len(data.samples), cfg.loss_sample, cfg.seed, data.client_id)
+    samples = data.samples if picked is None else [data.samples[i] for i in picked]
+    got = selection_values(data.family, _model(data, cfg, msg), samples, cfg.batch_size)
     unknown = set(keys) - set(got)
     if unknown:
         raise ValueError(f"unknown selection value(s) {sorted(unknown)}; known: {sorted(got)}")

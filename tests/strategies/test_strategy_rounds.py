@@ -67,3 +67,27 @@ def test_strategy_round_log_matches_its_selector(name: str, tmp_path) -> None:
         assert sorted(c["id"] for c in train["clients"]) == sorted(sel["selected"])
         replay.observe(r, {"loss": {c["id"]: c["loss"] for c in train["clients"]},
                            "num-examples": {c["id"]: float(c["num_examples"]) for c in train["clients"]}})
+
+
+def _round1_losses(run_config: dict, tmp_path, name: str) -> dict[int, float]:
+    cfg = RunConfig.from_flower(run_config)
+    grid = InProcessGrid(app, {n: {"partition-id": n, "num-partitions": NODES} for n in range(NODES)}, run_config)
+    start = ArrayRecord(model_family(cfg.model).build(dropout=cfg.dropout).state_dict())
+    with RoundLog(tmp_path / f"{name}.mcap") as log:
+        FLTPStrategy(build_selector(cfg, NODES), seed=cfg.seed, train_config={}, round_log=log).start(
+            grid, start, num_rounds=1)
+    cand = next(m for m in read_log(tmp_path / f"{name}.mcap")["/fl/round/candidates"] if m["round"] == 1)
+    return {row["id"]: row["loss"] for row in cand["values"] if "loss" in row}
+
+
+def test_loss_sample_queries_a_fixed_sample_of_each_clients_scenes(tmp_path) -> None:
+    """`loss-sample`: FLTP-DR's reported losses come from a seeded sample of each client's scenes: the same
+    sample on a second run, other values than over all scenes."""
+    base = {"data": "synthetic:tiny", "val-size": 18, "batch-size": 16, "strategy": "fltp-dr", "f1": 0.5,
+            "nu": 1, "seed": 3}
+    full = _round1_losses(base, tmp_path, "full")
+    sampled = _round1_losses({**base, "loss-sample": 3}, tmp_path, "sampled")
+    again = _round1_losses({**base, "loss-sample": 3}, tmp_path, "again")
+    assert sorted(full) == sorted(sampled) == list(range(NODES))
+    assert sampled == again
+    assert all(sampled[c] != full[c] for c in full)  # every tiny client holds more than 3 scenes
