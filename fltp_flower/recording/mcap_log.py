@@ -31,7 +31,7 @@ from mcap.writer import Writer
 from fltp_flower.data.errors import DataError, check_magic
 
 if TYPE_CHECKING:
-    from typing_extensions import Self  # typing.Self needs Python 3.11; the package supports 3.10
+    from typing import Self
 
 _NUM = {"type": "number"}
 _INT = {"type": "integer"}

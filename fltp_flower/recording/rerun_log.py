@@ -53,7 +53,7 @@ from fltp_flower.recording.rerun_scenes import (
 )
 
 if TYPE_CHECKING:
-    from typing_extensions import Self  # typing.Self needs Python 3.11; the package supports 3.10
+    from typing import Self
 
 __all__ = [
     "APPLICATION_ID",

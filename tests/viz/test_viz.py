@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
+import tomllib
 from pathlib import Path
 
 import matplotlib.image as mpimg
 import numpy as np
 import pandas as pd
 import pytest
-import tomllib
 from typer.testing import CliRunner
 from viz_fake_runs import (
     CLIENTS,
