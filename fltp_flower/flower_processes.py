@@ -38,6 +38,17 @@ def quiet_flower_logs() -> None:
         logger.addFilter(_DropUnactionable())
 
 
+RAY_ACCEL_VAR = "RAY_ACCEL_ENV_VAR_OVERRIDE_ON_ZERO"
+
+
+def ray_future_accelerator_default() -> None:
+    """Set RAY_ACCEL_ENV_VAR_OVERRIDE_ON_ZERO=0 in this process unless it is set. Run where the ClientApp module is
+    imported: in a simulation Flower loads it in the driver once (`vce_api.start_vce`, "Test if ClientApp can be
+    loaded") before `RayBackend` calls `ray.init`, which reads the variable at its end (its FutureWarning) and
+    hands it to the Ray workers it starts; so a plain `flwr run .` is as quiet as one with QUIET_FLOWER_ENV."""
+    os.environ.setdefault(RAY_ACCEL_VAR, QUIET_FLOWER_ENV[RAY_ACCEL_VAR])
+
+
 def run_config_arg(run_config: dict[str, object]) -> str:
     """`--run-config` text: strings in double quotes, numbers as they are."""
     return " ".join(f'{k}="{v}"' if isinstance(v, str) else f"{k}={v}" for k, v in run_config.items())

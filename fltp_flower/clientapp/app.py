@@ -17,9 +17,10 @@ from fltp_flower.clientapp.data import ClientData, limit_threads, load_client_da
 from fltp_flower.clientapp.faults import injectable
 from fltp_flower.config import RunConfig
 from fltp_flower.data.complexity import NormConstants, complexity
-from fltp_flower.flower_processes import quiet_flower_logs
+from fltp_flower.flower_processes import quiet_flower_logs, ray_future_accelerator_default
 from fltp_flower.training import TrainConfig, default_device, evaluate, selection_values, train_local
 
+ray_future_accelerator_default()  # before Flower's ray.init in this (driver) process: no Ray FutureWarning
 quiet_flower_logs()  # in the Ray actor that loads this app: no "Manually terminating ClientAppActor" at the end
 app = ClientApp()
 
