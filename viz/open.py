@@ -14,10 +14,10 @@ from viz.load import RRD_NAME, run_paths
 
 
 def rerun_binary() -> str:
-    """The viewer binary shipped in the rerun-sdk wheel (the `rerun` script is a wrapper that spawns it)."""
-    from fltp_flower.recording.rerun_log import bundled_rerun
+    """The viewer of this environment (`viewer_executable`: no PATH needed), else `rerun` looked up on PATH."""
+    from fltp_flower.recording.rerun_log import viewer_executable
 
-    return str(bundled_rerun() or "rerun")
+    return str(viewer_executable() or "rerun")
 
 
 def recording_for(run: str | Path) -> Path:

@@ -12,8 +12,12 @@ import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from fltp_flower.data.files import atomic_path
+
+if TYPE_CHECKING:
+    from rerun.experimental import ViewerClient
 
 
 class ViewerUnavailable(RuntimeError):
@@ -28,10 +32,10 @@ def viewer_problem() -> str | None:
         from rerun.experimental import ViewerClient  # noqa: F401
     except ImportError as exc:
         return f"rerun viewer API unavailable: {exc}"
-    from fltp_flower.recording.rerun_log import bundled_rerun
+    from fltp_flower.recording.rerun_log import viewer_executable
 
-    if bundled_rerun() is None:
-        return "the rerun viewer binary is not in the rerun-sdk wheel"
+    if viewer_executable() is None:
+        return "no rerun viewer executable in this environment (rerun-sdk's rerun_cli, or rerun beside python)"
     return None
 
 
@@ -39,6 +43,24 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+def spawn_headless_viewer() -> ViewerClient:
+    """A headless viewer of this environment (`viewer_executable`, so PATH need not hold the venv's bin), attached
+    to this process (ended with it or by `quit`), on a free port. ViewerUnavailable when it does not start."""
+    from rerun.experimental import ViewerClient
+
+    from fltp_flower.recording.rerun_log import viewer_executable
+
+    exe = viewer_executable()
+    if exe is None:
+        raise ViewerUnavailable("no rerun viewer executable in this environment")
+    os.environ.setdefault("WGPU_BACKEND", "vulkan")
+    os.environ.setdefault("XDG_RUNTIME_DIR", tempfile.mkdtemp(prefix="rerun-xdg-"))
+    try:  # executable_path: rerun's spawn otherwise searches PATH for `rerun`
+        return ViewerClient.spawn(headless=True, port=_free_port(), hide_welcome_screen=True, executable_path=str(exe))
+    except Exception as exc:  # adapter / process start failures
+        raise ViewerUnavailable(f"the headless viewer did not start: {exc}") from exc
 
 
 def screenshot(
@@ -56,15 +78,8 @@ def screenshot(
     problem = viewer_problem()
     if problem:
         raise ViewerUnavailable(problem)
-    from rerun.experimental import ViewerClient
-
     out = Path(out).resolve()
-    os.environ.setdefault("WGPU_BACKEND", "vulkan")
-    os.environ.setdefault("XDG_RUNTIME_DIR", tempfile.mkdtemp(prefix="rerun-xdg-"))
-    try:
-        client = ViewerClient.spawn(headless=True, port=_free_port(), hide_welcome_screen=True)
-    except Exception as exc:  # adapter / process start failures
-        raise ViewerUnavailable(f"the headless viewer did not start: {exc}") from exc
+    client = spawn_headless_viewer()
     with atomic_path(out, suffix=".png") as name:
         tmp = Path(name)
 

@@ -20,6 +20,7 @@ file stores them with y negated (the 2D view is y-down). Entity paths (docs/reco
 from __future__ import annotations
 
 import os
+import sys
 from collections import Counter
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -255,6 +256,18 @@ def bundled_rerun() -> Path | None:
         return None
     exe = Path(rerun_cli.__file__).parent / "rerun"
     return exe if exe.exists() else None
+
+
+def viewer_executable() -> Path | None:
+    """The Rerun viewer this Python's environment installed, found without PATH (a `.venv/bin/fltp` run from a
+    shell whose venv is not activated): $RERUN_CLI_PATH (the variable rerun-sdk's own `rerun` wrapper reads), the
+    binary in the rerun-sdk wheel (`rerun_cli/rerun`, what that wrapper runs), or a `rerun` beside this Python;
+    None when none exists. Pass it as `executable_path`: rerun's `spawn` otherwise searches PATH for `rerun`."""
+    override = os.environ.get("RERUN_CLI_PATH")
+    for candidate in (Path(override) if override else None, bundled_rerun(), Path(sys.executable).parent / "rerun"):
+        if candidate is not None and candidate.is_file() and os.access(candidate, os.X_OK):
+            return candidate
+    return None
 
 
 def compact_rrd(path: str | Path) -> bool:
