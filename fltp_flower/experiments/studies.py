@@ -15,7 +15,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-SIZES = ("small", "paper")
+SIZES = ("small", "paper")  # every study has these; `fleet` belongs to `decisive` alone (below)
 
 # The shared part of every cell, per size (run-config keys as in pyproject's [tool.flwr.app.config]).
 BASE: dict[str, dict[str, Any]] = {
@@ -28,7 +28,15 @@ BASE: dict[str, dict[str, Any]] = {
               "local-epochs": 4, "batch-size": 32, "lr": 0.0005, "alpha": 0.5, "val-size": 600,
               "eval-interval": 10, "record-scenes": 6},
 }
-CLIENTS = {"small": 10, "paper": 100}
+# `fleet`: a federation where the selection rules have room to differ (issue 26): C = 50, f1 = 0.1 (k1 = 5) as in
+# the paper, alpha = 0.1, >= 500 validation scenes, from a random model. PROVISIONAL until the pilot (seeds 101 and
+# 102, which no reported table uses) has run: docs/preregistration.md then fixes these settings before any run
+# that is reported.
+BASE["fleet"] = {"data": "synthetic:large", "model": "hivt-64", "num-server-rounds": 20, "f1": 0.1, "f2": 1.0,
+                 "local-epochs": 1, "batch-size": 32, "lr": 0.003, "alpha": 0.1, "val-size": 600,
+                 "eval-interval": 4, "record-scenes": 0, "loss-sample": 32}
+CLIENTS = {"small": 10, "paper": 100, "fleet": 50}
+PILOT_SEEDS = (101, 102)  # the `fleet` pilot's seeds: chosen before any run, reported in no table
 SMOKE = {"data": "synthetic:tiny", "model": "hivt-64", "num-server-rounds": 2, "f1": 0.5, "local-epochs": 1,
          "batch-size": 16, "lr": 0.003, "alpha": 0.5, "val-size": 12, "eval-interval": 1, "record-scenes": 0}
 
@@ -94,7 +102,7 @@ class Study:
         elif size in BASE:
             base, clients = BASE[size], CLIENTS[size]
         else:
-            raise ValueError(f"unknown size {size!r}; choose from {SIZES}")
+            raise ValueError(f"unknown size {size!r}; choose from {sorted(BASE)}")
         out = []
         for name, overrides in self.grid(size):
             config = {**base, **overrides}
@@ -171,6 +179,12 @@ def _beyond(size: str) -> list[tuple[str, dict[str, Any]]]:
             ("fltp-dr-stale2", {"strategy": "fltp-dr", "nu": nu, "max-staleness": 2})]
 
 
+def _decisive(size: str) -> list[tuple[str, dict[str, Any]]]:
+    """The paper's headline comparison at alpha = 0.1 (nu = floor(k1 / 2) = 2 of k1 = 5)."""
+    return [("random", {"strategy": "fltp"}), ("high-loss", {"strategy": "high-loss"}),
+            ("fltp-dr", {"strategy": "fltp-dr", "nu": 2})]
+
+
 def _smoke(size: str) -> list[tuple[str, dict[str, Any]]]:
     return [("random", {"strategy": "fltp"}), ("fltp-dr", {"strategy": "fltp-dr", "nu": 1}),
             ("centralized", {"kind": "central", "epochs": 1})]
@@ -201,6 +215,9 @@ STUDIES: dict[str, Study] = {s.name: s for s in (
     Study("beyond", "Power-of-Choice, Oort, FLTP-DR-prob with and without Hájek weighting, FLTP-DR with "
           "reused losses, against Random and FLTP-DR", _beyond, "random", contender="fltp-dr",
           pairs=(("fltp-dr-prob-hajek", "fltp-dr-prob"), ("fltp-dr-stale2", "fltp-dr"))),
+    Study("decisive", "Random, High Loss and FLTP-DR at alpha = 0.1 in a federation of 50 vehicles where the "
+          "rules train different vehicles (issue 26; settings provisional until the pilot)", _decisive, "random",
+          sizes=("fleet",), seeds={"fleet": PILOT_SEEDS}, contender="fltp-dr"),
     Study("smoke", "two federated cells of two rounds and a one-epoch centralized cell on synthetic:tiny (the "
           "CI end-to-end test)", _smoke, "random",
           sizes=("smoke",), seeds={"smoke": (0,)}),

@@ -246,3 +246,22 @@ def test_missing_and_torn_logs_are_not_finished(tmp_path) -> None:
     csv = tmp_path / "metrics.csv"
     csv.write_text("epoch,minADE\n1,3.0\n2,2.5\n")
     assert is_finished(csv, 2) and not is_finished(csv, 3)
+
+
+def test_the_fleet_size_gives_selection_room_as_issue_26_asks() -> None:
+    """`decisive` at `fleet`: C >= 50, f1 = 0.1, alpha = 0.1, >= 500 validation scenes, from a random model, the
+    same config but the strategy for every cell (distinct run keys), nu = floor(k1 / 2)."""
+    from fltp_flower.experiments.studies import PILOT_SEEDS, get_study
+
+    study = get_study("decisive")
+    cells = study.cells("fleet")
+    assert [c.name for c in cells] == ["random", "high-loss", "fltp-dr"]
+    for cell in cells:
+        cfg = cell.run_config(PILOT_SEEDS[0])
+        assert cell.clients >= 50 and cfg["f1"] == 0.1 and cfg["alpha"] == 0.1 and cfg["val-size"] >= 500
+        assert cfg.get("init", "") == "" and cfg["data"] == "synthetic:large"
+    k1 = int(0.1 * cells[0].clients)
+    assert cells[2].config["nu"] == k1 // 2
+    assert len({c.key(PILOT_SEEDS[0]) for c in cells}) == 3
+    with pytest.raises(ValueError, match="unknown size"):
+        get_study("selection").cells("huge")
