@@ -20,10 +20,10 @@ $(BIN)/fltp: pyproject.toml
 install: $(BIN)/fltp
 
 # The main job: a federated FLTP-DR simulation on the built-in synthetic city: 10 simulated vehicles, 3 trained
-# per round (1 by complexity, 2 by loss), starting from the shipped pretrained HiVT-64; 2 ClientApps at a time
-# on 2 cores (one CPU each).
+# per round (1 by complexity, 2 by loss), starting from a deliberately early HiVT-64 checkpoint so that the rounds
+# visibly improve it (3 local epochs at lr 3e-3 each round); 2 ClientApps at a time on 2 cores (one CPU each).
 run: install
-	$(BIN)/flwr run . --stream --run-config 'init="builtin:hivt-64"' \
+	$(BIN)/flwr run . --stream --run-config 'init="builtin:hivt-64-early" lr=0.003 local-epochs=3' \
 		--federation-config 'num-supernodes=10 client-resources-num-cpus=1'
 
 # `flwr run` leaves its local SuperLink running; end it (and its children) by PID.

@@ -6,7 +6,7 @@ Inputs: the real Argoverse v1 sample CSVs (no map). As they have no map, featuri
 grid of lanes laid around each scene (roads every 50 m both ways, 4 lanes each, 25 m segments of 10
 points, within +-150 m of the AV), denser than a typical Argoverse scene. With --synthetic, a synthetic
 dataset (with maps) is generated into a temp folder and read through its vector maps.
-Reference: the official HiVT preprocessing takes ~3.5 h for ~245k sequences (~50 ms/scene, README).
+Reference: the official HiVT preprocessing takes ~3.5 h for ~245k sequences (~50 ms/scene, docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -131,7 +131,7 @@ def main() -> None:
     bench_real(args.data, args.repeats)
     if args.synthetic:
         bench_synthetic(args.repeats)
-    print("official HiVT preprocessing (README): ~50 ms/scene")
+    print("official HiVT preprocessing (docs/benchmarks.md): ~50 ms/scene")
 
 
 if __name__ == "__main__":

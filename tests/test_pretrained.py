@@ -11,7 +11,7 @@ import torch
 from fltp_flower import pretrained
 from fltp_flower.data.errors import DataError
 from fltp_flower.data.synthetic import GENERATOR_VERSION
-from fltp_flower.pretrained import BUILTIN, REPRODUCE, builtin_path, load_init
+from fltp_flower.pretrained import BUILTIN, BUILTIN_MODEL, REPRODUCE, builtin_path, load_init
 
 FOLDER = Path(pretrained.__file__).parent
 
@@ -21,7 +21,7 @@ def test_shipped_checkpoint_is_of_the_current_city(name: str) -> None:
     path = builtin_path(name)
     state = torch.load(path, weights_only=False, map_location="cpu")
     assert set(state) == {"model_name", "model", "generator_version"}  # only what init needs
-    assert state["model_name"] == name
+    assert state["model_name"] == BUILTIN_MODEL[name]
     assert path.stat().st_size < 5 * 2**20
     assert state["generator_version"] == GENERATOR_VERSION, (
         f"{path} was trained on city version {state['generator_version']}, the generator is at "
@@ -34,11 +34,19 @@ def test_reproducing_commands_are_documented() -> None:
         assert command in readme
 
 
-def test_builtin_init_gives_the_shipped_weights() -> None:
-    weights = load_init("builtin:hivt-64", "hivt-64")
-    shipped = torch.load(builtin_path("hivt-64"), weights_only=False)["model"]
+@pytest.mark.parametrize("name", sorted(BUILTIN))
+def test_builtin_init_gives_the_shipped_weights(name: str) -> None:
+    weights = load_init(f"builtin:{name}", BUILTIN_MODEL[name])
+    shipped = torch.load(builtin_path(name), weights_only=False)["model"]
     assert weights.keys() == shipped.keys()
     assert all(torch.equal(weights[k], shipped[k]) for k in weights)
+
+
+def test_the_early_checkpoint_is_an_earlier_stage_of_training() -> None:
+    """`builtin:hivt-64-early` (what `make run` starts from) is not the finished model: their weights differ."""
+    early = load_init("builtin:hivt-64-early", "hivt-64")
+    full = load_init("builtin:hivt-64", "hivt-64")
+    assert any(not torch.equal(early[k], full[k]) for k in full)
 
 
 def test_found_through_sys_path_from_an_app_copy(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

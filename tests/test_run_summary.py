@@ -41,8 +41,8 @@ def test_summary_puts_constant_velocity_beside_every_round(tmp_path: Path) -> No
                         "minFDE 19.000 -> 6.500 m (-12.500, -66 %)")
     # the repeated choices, explained: 7 by complexity and 5 by loss in both rounds (1 and 2 took turns)
     assert lines[7].startswith("[fltp] client 7 was chosen by top-complexity in all 2 rounds: ")
-    assert "reported once and does not change" in lines[7] and "nu = 1 pick(s)" in lines[7]
-    assert lines[8].startswith("[fltp] client 5 was chosen by top-loss in all 2 rounds: its loss")
+    assert lines[7].endswith("κ̄_c is reported once and does not change, so the nu = 1 pick(s) by complexity repeat")
+    assert lines[8] == "[fltp] client 5 was chosen by top-loss in all 2 rounds: its loss under the global model stayed among the largest"
     assert lines[9] == f"[fltp] open the recording: fltp viz open {out}"
     assert lines[10] == f"[fltp] plot the curves:    fltp viz curves {out} -o {out / 'curves.png'}"
 

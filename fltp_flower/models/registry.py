@@ -127,7 +127,7 @@ FAMILIES: dict[str, Callable[[str], ModelFamily]] = {
     "hivt-32": _hivt_family,
     "hpnet": _hpnet_family,
     "hpnet-small": _hpnet_family,
-    "hpnet-stable": _hpnet_family,  # the named option angle_cut_eps (README, Models)
+    "hpnet-stable": _hpnet_family,  # the named option angle_cut_eps (docs/models.md)
     "hpnet-small-stable": _hpnet_family,
 }
 

@@ -16,12 +16,16 @@ from fltp_flower.data.errors import DataError
 
 BUILTIN_PREFIX = "builtin:"
 # builtin name -> file in this folder; each was trained on the built-in city of the generator version it stores
-BUILTIN: dict[str, str] = {"hivt-64": "hivt64-city-v2.pt"}
-# how the shipped file was made (README.md here): train centrally, then keep what `init` needs
+BUILTIN: dict[str, str] = {"hivt-64": "hivt64-city-v2.pt", "hivt-64-early": "hivt64-early-city-v2.pt"}
+BUILTIN_MODEL: dict[str, str] = {"hivt-64": "hivt-64", "hivt-64-early": "hivt-64"}  # the `model` each one is
+# how the shipped files were made (README.md here): train centrally, then keep what `init` needs
 REPRODUCE = (
     ("fltp train-central --data synthetic:medium --epochs 28 --lr 3e-3 --batch-size 32 --val-size 150 "
      "--threads 2 --out /tmp/central-v2"),
     "python -m fltp_flower.pretrained /tmp/central-v2/best.pt fltp_flower/pretrained/hivt64-city-v2.pt",
+    ("fltp train-central --data synthetic:medium --epochs 4 --lr 3e-3 --batch-size 32 --val-size 150 "
+     "--threads 2 --out /tmp/central-early"),
+    "python -m fltp_flower.pretrained /tmp/central-early/best.pt fltp_flower/pretrained/hivt64-early-city-v2.pt",
 )
 
 

@@ -66,9 +66,8 @@ def _progress_line(first: Mapping[str, float], last: Mapping[str, float], last_r
 
 
 _WHY = {
-    "top-complexity": "a client's mean scene complexity κ̄_c is reported once and does not change, so the "
-                      "nu = {nu} pick(s) by complexity take the same vehicle(s) every round",
-    "top-loss": "its loss under the global model stayed among the largest of the queried clients",
+    "top-complexity": "κ̄_c is reported once and does not change, so the nu = {nu} pick(s) by complexity repeat",
+    "top-loss": "its loss under the global model stayed among the largest",
     "top-nll": "its NLL under the global model stayed among the largest of the candidates",
 }
 

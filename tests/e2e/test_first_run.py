@@ -117,3 +117,18 @@ def test_a_mixture_size_without_a_mixture_is_refused_in_one_line_before_anything
     assert "[ROUND" not in text
     after = set(flower.runs_home.glob("*")) if flower.runs_home.exists() else set()
     assert after == before  # nothing written
+
+
+EARLY = {**CONFIG, "init": "builtin:hivt-64-early", "lr": 0.003, "local-epochs": 3}  # `make run`'s start
+
+
+def test_the_first_run_from_the_early_checkpoint_improves_the_model(flower) -> None:
+    """`make run` starts from `builtin:hivt-64-early` with 3 local epochs at lr 3e-3: the rounds must visibly
+    improve the global model, and the summary says so (and why a rule repeats a client)."""
+    out, text = flower.run(NODES, **EARLY)
+    evals = {m["round"]: m["metrics"] for m in read_log(out / "rounds.mcap")["/fl/round/eval"]}
+    assert evals[2]["minADE"] < evals[1]["minADE"] < evals[0]["minADE"]
+    lines = text.splitlines()
+    progress = next(line for line in lines if line.startswith("[fltp] over rounds 1-2 the global model"))
+    assert progress.startswith("[fltp] over rounds 1-2 the global model improved: minADE ")
+    assert f"{evals[0]['minADE']:.3f} -> {evals[2]['minADE']:.3f} m" in progress

@@ -139,7 +139,7 @@ def test_predict_target_invariant_to_rotation_and_translation(config) -> None:
 def test_official_branch_cut_is_the_default_and_is_not_rotation_invariant_on_collinear_steps() -> None:
     """The default is the official maths (angle_cut_eps = 0): there, a track's previous step lying exactly
     behind it gives atan2 = +π or −π by rounding, so a rotated copy of the scene can get other outputs.
-    This is why the named option exists (README, Models)."""
+    This is why the named option exists (docs/models.md)."""
     assert hpnet_official().angle_cut_eps == 0.0 and hpnet_small().angle_cut_eps == 0.0
     assert HPNet.from_preset("hpnet-small-stable").config == hpnet_small(angle_cut_eps=STABLE_ANGLE_CUT_EPS)
     model = HPNet(hpnet_small(), seed=2).eval()

@@ -1,6 +1,6 @@
 """Learning is real: centralized HiVT-64 on the built-in synthetic city — the loss falls and, after a short
 training, the predictions beat the constant-velocity baseline on minADE and minFDE (on the scenes it trained on;
-the README reports the held-out figures of a longer run)."""
+docs/models.md reports the held-out figures of a longer run)."""
 
 from __future__ import annotations
 

@@ -50,7 +50,7 @@ class HPNetConfig:
     laplace_scale: bool = True  # our extension (see module docstring)
     checkpoint_lanes: bool = False  # recompute lane attention in backward (less memory, same results)
     angle_cut_eps: float = 0.0  # 0 = the official branch cut of the relative angles; > 0 (the named option, e.g.
-    # geometry.STABLE_ANGLE_CUT_EPS) moves it off the exact ±π direction of collinear inputs (docs: README Models)
+    # geometry.STABLE_ANGLE_CUT_EPS) moves it off the exact ±π direction of collinear inputs (docs/models.md)
 
 
 def hpnet_official(**overrides: object) -> HPNetConfig:
