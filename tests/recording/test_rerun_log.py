@@ -13,7 +13,6 @@ import pytest
 import torch
 
 from fltp_flower.recording.rerun_blueprint import MODE_COLORS, metric_path, scene_path
-from fltp_flower.recording.rerun_scenes import through_junction
 from fltp_flower.recording.rerun_log import (
     RerunRecorder,
     ellipse_strips,
@@ -22,6 +21,7 @@ from fltp_flower.recording.rerun_log import (
     scene_view_from_sample,
     target_to_scene,
 )
+from fltp_flower.recording.rerun_scenes import through_junction
 from viz.load import read_rrd
 
 
