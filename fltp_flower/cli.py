@@ -127,59 +127,19 @@ def realism(source: str = typer.Argument(..., help="'synthetic:<preset>[:<seed>]
             ) -> None:
     """How realistic a data source is: jitter, speeds, manoeuvres, overlaps, fragments ... per city of SOURCE,
     beside real Argoverse v1.1 (definitions: docs/data.md)."""
-    from fltp_flower.data.realism import default_against, realism_report
+    from fltp_flower.corpus import resolve_source
+    from fltp_flower.data.realism_report import default_against, realism_report
 
     if split not in ("train", "val", "all"):
         _fail(f"--split must be train, val or all, got {split!r}")
     real = None if (against or "").lower() == "none" else (against or default_against())
-    report = realism_report(source, real, split=split, max_scenes=max_scenes)
+    report = realism_report(source, real, split=split, max_scenes=max_scenes, resolve=resolve_source)
     typer.echo(report.markdown(), nl=False)
     if out is not None:
         written = report.write(out)
         typer.echo(f"wrote {', '.join(p.name for p in written)} to {out}", err=True)
     typer.echo(f"{sum(int(m['scenes']) for m in report.numbers.values())} scenes measured in "
                f"{report.seconds:.1f} s", err=True)
-
-
-def central_data(data: str, manifest: Path | None, client: int | None, val_size: int, seed: int):
-    """(corpus, train ids, validation ids, their strata): one client's partition of a manifest, or the whole
-    training split; the validation set is the manifest's or, without one, the very set a federated run with
-    this `seed` and `val_size` validates on (`run_validation`, as in its manifest)."""
-    from fltp_flower.corpus import metadata, open_corpus
-    from fltp_flower.data.manifest import read_manifest, run_validation
-    from fltp_flower.data.partition import STRATA
-
-    if client is not None and manifest is None:
-        _fail("--client needs --manifest (make one with `fltp data partition`)")
-    corpus = open_corpus(data, progress=True)
-    if manifest is not None:
-        m = read_manifest(manifest)
-        if client is not None and client not in m.clients:
-            _fail(f"client {client} is not in {manifest} (clients {sorted(m.clients)})")
-        train_ids = m.clients[client] if client is not None else m.train_ids
-        pairs = [(i, s) for s in STRATA for i in m.validation[s]]
-    else:
-        meta = metadata(corpus)
-        train_ids = meta.loc[meta["split"] == "train", "seq_id"].tolist()
-        validation = run_validation(meta, val_size, seed)
-        pairs = [(i, s) for s in STRATA for i in validation[s]]
-    return corpus, train_ids, [p[0] for p in pairs], [p[1] for p in pairs]
-
-
-def model_and_cv_metrics(corpus, family, model, val_ids: list[str], strata: list[str], batch_size: int = 32
-                         ) -> tuple[dict[str, float], dict[str, float], list[dict], list[str]]:
-    """(the model's metrics, constant velocity's, the model's validation samples, their strata) on the validation
-    scenes `val_ids` (a bad file left out); constant velocity reads HiVT's fields, so it gets HiVT samples."""
-    from fltp_flower.corpus import validation_samples
-    from fltp_flower.evaluation import constant_velocity_metrics
-    from fltp_flower.models.registry import model_family
-    from fltp_flower.training import evaluate
-
-    val, val_strata = validation_samples(corpus, family, val_ids, strata)
-    cv_val, cv_strata = ((val, val_strata) if family.name.startswith("hivt")
-                         else validation_samples(corpus, model_family("hivt-64"), val_ids, strata))
-    return (evaluate(family, model, val, batch_size, val_strata), constant_velocity_metrics(cv_val, cv_strata),
-            val, val_strata)
 
 
 @app.command("train-central")
@@ -195,12 +155,15 @@ def train_central_cmd(
     import torch
 
     from fltp_flower.central import CentralConfig, train_central
-    from fltp_flower.corpus import samples, validation_samples
+    from fltp_flower.corpus import ClientChoiceError, central_data, samples, validation_samples
     from fltp_flower.models.registry import model_family
 
     if threads:
         torch.set_num_threads(threads)
-    corpus, train_ids, val_ids, strata = central_data(data, manifest, client, val_size, seed)
+    try:
+        corpus, train_ids, val_ids, strata = central_data(data, manifest, client, val_size, seed)
+    except ClientChoiceError as exc:
+        _fail(str(exc))
     family = model_family(model)
     train = samples(corpus, family, train_ids, "train", progress=True)
     val, strata = validation_samples(corpus, family, val_ids, strata)
@@ -215,6 +178,8 @@ def evaluate_cmd(checkpoint: Path, data: str = typer.Option("synthetic:default",
     """Metrics of a checkpoint on the fixed mixed validation set, overall and per E/M/H stratum, beside the
     constant-velocity baseline."""
     from fltp_flower.central import load_checkpoint
+    from fltp_flower.corpus import central_data
+    from fltp_flower.evaluation import model_and_cv_metrics
     from fltp_flower.models.registry import model_family
 
     family, model = load_checkpoint(checkpoint, model_family)

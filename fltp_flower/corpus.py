@@ -1,4 +1,5 @@
-"""A data source end to end: the dataset root, its per-scene metadata, partition manifests and feature samples.
+"""A data source end to end: the dataset root, its per-scene metadata, partition manifests, feature samples and
+the train / validation ids of a centralized run (`central_data`, shared by the CLI and the viewer).
 
 `open_corpus("synthetic:default")` generates the built-in city on first use; any other string is an
 Argoverse-format root (`<root>/{train,val}/data/*.csv`, optional `<root>/map_files/*.xml`). Derived files
@@ -24,11 +25,23 @@ from fltp_flower.data.complexity import StaleMetadataError, read_metadata, score
 from fltp_flower.data.dataset import feature_cache, prepare_samples, read_scene
 from fltp_flower.data.errors import DataError
 from fltp_flower.data.files import atomic_write_text, file_lock
-from fltp_flower.data.manifest import DataSource, Manifest, build_manifest, read_manifest, write_manifest
+from fltp_flower.data.manifest import (
+    DataSource,
+    Manifest,
+    build_manifest,
+    read_manifest,
+    run_validation,
+    write_manifest,
+)
+from fltp_flower.data.partition import STRATA
 from fltp_flower.models.registry import ModelFamily
 
 BUILTIN = "synthetic:"
 SPLITS = ("train", "val")
+
+
+class ClientChoiceError(ValueError):
+    """`central_data` was asked for a client it cannot take (no manifest, or not one of its clients)."""
 
 
 @dataclass(frozen=True)
@@ -80,6 +93,13 @@ def open_corpus(data: str, progress: bool = False) -> Corpus:
     stamps = [str(root)] + [str((root / s / "data").stat().st_mtime_ns) for s in SPLITS if (root / s / "data").is_dir()]
     digest = hashlib.sha1("|".join(stamps).encode() + _version_tag()).hexdigest()[:10]
     return Corpus(root, DataSource(str(root), "argoverse-v1"), data_home() / "work" / f"{root.name}-{digest}")
+
+
+def resolve_source(source: str) -> Path:
+    """The folder of a SOURCE: "synthetic:<preset>[:<seed>]" (generated on first use) or a folder."""
+    if source.startswith("synthetic:"):
+        return open_corpus(source, progress=True).root
+    return Path(source).expanduser().resolve()
 
 
 def _scenes(corpus: Corpus, failures: list[tuple[str, str]]) -> Iterator:
@@ -162,6 +182,29 @@ def validation_samples(corpus: Corpus, family: ModelFamily, seq_ids: Sequence[st
     got = samples(corpus, family, seq_ids, "val")
     kept = {s["seq_id"] for s in got} if got and "seq_id" in got[0] else set(seq_ids)
     return got, [s for i, s in zip(seq_ids, strata) if i in kept]
+
+
+def central_data(data: str, manifest: Path | None, client: int | None, val_size: int, seed: int
+                 ) -> tuple[Corpus, list[str], list[str], list[str]]:
+    """(corpus, train ids, validation ids, their strata): one client's partition of a manifest, or the whole
+    training split; the validation set is the manifest's or, without one, the very set a federated run with
+    this `seed` and `val_size` validates on (`run_validation`, as in its manifest). ClientChoiceError when
+    `client` is given without a manifest or is not one of its clients."""
+    if client is not None and manifest is None:
+        raise ClientChoiceError("--client needs --manifest (make one with `fltp data partition`)")
+    corpus = open_corpus(data, progress=True)
+    if manifest is not None:
+        m = read_manifest(manifest)
+        if client is not None and client not in m.clients:
+            raise ClientChoiceError(f"client {client} is not in {manifest} (clients {sorted(m.clients)})")
+        train_ids = m.clients[client] if client is not None else m.train_ids
+        pairs = [(i, s) for s in STRATA for i in m.validation[s]]
+    else:
+        meta = metadata(corpus)
+        train_ids = meta.loc[meta["split"] == "train", "seq_id"].tolist()
+        validation = run_validation(meta, val_size, seed)
+        pairs = [(i, s) for s in STRATA for i in validation[s]]
+    return corpus, train_ids, [p[0] for p in pairs], [p[1] for p in pairs]
 
 
 @functools.lru_cache(maxsize=8)

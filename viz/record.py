@@ -44,7 +44,8 @@ def record_model(weights: Path, out: Path, *, model: str | None, data: str, val_
     `seed`, as a run's recording picks them) or the validation scenes named in `scenes` (seq ids, in that
     order), the model's predicted modes at time `label` on the round timeline, and its metrics and constant
     velocity's (`cv/…`) as the metric panels' points there."""
-    from fltp_flower.cli import central_data, model_and_cv_metrics
+    from fltp_flower.corpus import central_data
+    from fltp_flower.evaluation import model_and_cv_metrics
     from fltp_flower.recording.rerun_log import RerunRecorder, record_round
     from fltp_flower.recording.rerun_scenes import pick_scenes, scene_view_from_sample
 

@@ -1,5 +1,6 @@
-"""`fltp_flower.data.realism`: every measure on hand-made scenes with a known answer, the smoothing against
-scipy's savgol_filter, the constant-velocity baseline against the project's, and `fltp data realism` end to end."""
+"""`fltp_flower.data.realism` and `realism_report`: every measure on hand-made scenes with a known answer, the
+smoothing against scipy's savgol_filter, the constant-velocity baseline against the project's, and
+`fltp data realism` end to end."""
 
 from __future__ import annotations
 
@@ -14,15 +15,8 @@ import pytest
 from scipy.signal import savgol_filter
 from typer.testing import CliRunner
 
-from fltp_flower.data.realism import (
-    FIGURES,
-    REAL_LABEL,
-    TABLE_ROWS,
-    _close_pairs,
-    measure,
-    scene_stats,
-    smooth_tracks,
-)
+from fltp_flower.data.realism import _close_pairs, measure, scene_stats, smooth_tracks
+from fltp_flower.data.realism_report import FIGURES, REAL_LABEL, TABLE_ROWS
 from fltp_flower.data.scene import NUM_STEPS, Scene
 
 T = np.arange(NUM_STEPS) * 0.1  # (50,) seconds
@@ -250,7 +244,7 @@ def _city(path: Path) -> str:
 
 def test_sources_splits_and_the_even_subsample_per_city(tmp_path: Path) -> None:
     from fltp_flower.data.errors import DataError
-    from fltp_flower.data.realism import sequence_files, subsample_by_city
+    from fltp_flower.data.realism_report import sequence_files, subsample_by_city
 
     def write(path: Path, city: str) -> Path:
         path.parent.mkdir(parents=True, exist_ok=True)

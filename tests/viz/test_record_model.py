@@ -19,8 +19,7 @@ DATA = "synthetic:tiny"
 
 
 def test_recording_of_a_plain_state_dict_holds_its_modes_on_scenes_of_the_chosen_stratum(tmp_path: Path) -> None:
-    from fltp_flower.cli import central_data
-    from fltp_flower.corpus import validation_samples
+    from fltp_flower.corpus import central_data, validation_samples
 
     weights = tmp_path / "final_model.pt"  # what a run (or `--keep-models`) leaves: a bare state dict
     torch.save(torch.load(builtin_path("hivt-64"), weights_only=False)["model"], weights)
