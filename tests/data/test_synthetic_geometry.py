@@ -13,7 +13,8 @@ from fltp_flower.data.synthetic import CITIES, city_network
 from fltp_flower.data.synthetic.cities import _suburb, _urban, city_layout
 from fltp_flower.data.synthetic.geometry import Curve, keyhole, segment_distance
 from fltp_flower.data.synthetic.network import SIM_POINTS, TURN_LEFT, TURN_NONE, TURN_RIGHT
-from fltp_flower.data.synthetic.roads import LATERAL_ACCEL, NetworkBuilder
+from fltp_flower.data.synthetic.road_parts import LATERAL_ACCEL
+from fltp_flower.data.synthetic.roads import NetworkBuilder
 
 OLD_LANE_KM = {"URBAN": 38.08, "SUBURB": 23.25}  # total lane length of city version 1
 CLEAR = 2.5  # m
