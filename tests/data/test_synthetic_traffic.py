@@ -12,6 +12,8 @@ from fltp_flower.data.synthetic import CITIES, CITY_STYLES, city_network, genera
 from fltp_flower.data.synthetic import traffic as T
 from fltp_flower.data.synthetic.bodies import PEDESTRIAN_RADIUS
 from fltp_flower.data.synthetic.conflicts import conflicts_of
+from fltp_flower.data.synthetic.traffic_overlaps import UnresolvedOverlap
+from fltp_flower.data.synthetic.traffic_params import HALF, ZONE_MARGIN
 from fltp_flower.data.synthetic.windows import SWITCH_STRIDE
 
 PED_UID = 10**9  # pedestrians' uids start here (traffic.simulate)
@@ -213,7 +215,7 @@ def test_vehicles_that_give_way_enter_only_into_a_gap(city):
     traffic, peds = T.start_traffic(net, style, cfg, rng)
     table = conflicts_of(net)
     rows = np.flatnonzero(table.yields)
-    line = table.enter[rows] - T.HALF - T.ZONE_MARGIN
+    line = table.enter[rows] - HALF - ZONE_MARGIN
     entered, short = 0, 0
     for _ in range(300):
         lane0, s0, active0 = traffic.lane.copy(), traffic.s.copy(), traffic.active.copy()
@@ -265,7 +267,7 @@ def test_an_initial_overlap_with_a_walker_is_named_not_a_hang(walker_on_car):
     """The case of the hung `large` chunk: before the first step a walker stands on a parked car. Putting bodies
     back cannot remove that overlap; the step says so (step, bodies) instead of looping for ever."""
     traffic, peds, car = walker_on_car
-    with pytest.raises(T.UnresolvedOverlap, match=rf"step 0: bodies {car}-{traffic.slots}\b"):
+    with pytest.raises(UnresolvedOverlap, match=rf"step 0: bodies {car}-{traffic.slots}\b"):
         traffic.step(peds)
 
 

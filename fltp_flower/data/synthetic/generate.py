@@ -25,7 +25,8 @@ from fltp_flower.data.scene import Scene
 from fltp_flower.data.synthetic.cities import CITIES, CITY_STYLES, city_network
 from fltp_flower.data.synthetic.fingerprint import dataset_digest
 from fltp_flower.data.synthetic.presets import Preset, get_preset
-from fltp_flower.data.synthetic.traffic import SimConfig, UnresolvedOverlap, simulate
+from fltp_flower.data.synthetic.traffic import SimConfig, simulate
+from fltp_flower.data.synthetic.traffic_overlaps import UnresolvedOverlap
 from fltp_flower.data.synthetic.windows import SceneCutter
 
 GENERATOR_VERSION = "2"  # city version 2: tracker noise, interaction, curved roads, parked cars
