@@ -1,6 +1,6 @@
-"""The synthetic scenes' sensor model (`synthetic.windows`) and the body-overlap test (`synthetic.bodies`):
-hand-made boxes and discs, tracker noise / dropouts / id switches / timestamps on generated scenes, the
-`noise=False` twin of a scene, and the v1 reader on irregular timestamps."""
+"""The synthetic scenes' sensor model (`synthetic.sensor`, applied by `synthetic.windows`) and the body-overlap
+test (`synthetic.bodies`): hand-made boxes and discs, tracker noise / dropouts / id switches / timestamps on
+generated scenes, the `noise=False` twin of a scene, and the v1 reader on irregular timestamps."""
 
 from __future__ import annotations
 
@@ -15,14 +15,9 @@ from fltp_flower.data.scene import NUM_STEPS, Scene
 from fltp_flower.data.synthetic import CITY_STYLES, city_network, generate_scenes
 from fltp_flower.data.synthetic.bodies import overlapping_pairs
 from fltp_flower.data.synthetic.generate import city_vector_map
+from fltp_flower.data.synthetic.sensor import SWITCH_STRIDE, TIME_JITTER_MAX, occluded
 from fltp_flower.data.synthetic.traffic import DT, SimConfig, SimRecord, simulate
-from fltp_flower.data.synthetic.windows import (
-    EPOCH,
-    SWITCH_STRIDE,
-    TIME_JITTER_MAX,
-    SceneCutter,
-    occluded,
-)
+from fltp_flower.data.synthetic.windows import EPOCH, SceneCutter
 
 HALF_DIAG = float(np.hypot(2.25, 0.95))
 

@@ -12,9 +12,9 @@ from fltp_flower.data.synthetic import CITIES, CITY_STYLES, city_network, genera
 from fltp_flower.data.synthetic import traffic as T
 from fltp_flower.data.synthetic.bodies import PEDESTRIAN_RADIUS
 from fltp_flower.data.synthetic.conflicts import conflicts_of
+from fltp_flower.data.synthetic.sensor import SWITCH_STRIDE
 from fltp_flower.data.synthetic.traffic_overlaps import UnresolvedOverlap
 from fltp_flower.data.synthetic.traffic_params import HALF, ZONE_MARGIN
-from fltp_flower.data.synthetic.windows import SWITCH_STRIDE
 
 PED_UID = 10**9  # pedestrians' uids start here (traffic.simulate)
 
