@@ -10,7 +10,7 @@ from collections.abc import Iterable
 from flwr.app import Message, MetricRecord, RecordDict
 from support.grid_inprocess import set_task_identity
 
-from fltp_flower.strategies.fltp import in_flight_limit, send_and_receive
+from fltp_flower.strategies.messaging import in_flight_limit, send_and_receive
 
 
 class DelayedGrid:
