@@ -64,7 +64,8 @@ def test_partition_with_a_mixture_writes_its_own_manifest_not_the_plain_ones(tmp
 
 def test_a_central_cell_with_a_mixture_trains_on_the_mixtures_manifest(tmp_path: Path,
                                                                        monkeypatch: pytest.MonkeyPatch) -> None:
-    from fltp_flower.experiments.runner import Job, central_manifest
+    from fltp_flower.experiments.jobs import Job
+    from fltp_flower.experiments.launch import central_manifest
     from fltp_flower.experiments.studies import Cell
 
     monkeypatch.setenv("FLTP_DATA_HOME", str(tmp_path / "home"))

@@ -10,7 +10,8 @@ import pytest
 from typer.testing import CliRunner
 
 from fltp_flower.cli import app
-from fltp_flower.experiments.runner import jobs, ray_cpus, run_study, same_run_elsewhere
+from fltp_flower.experiments.jobs import jobs, ray_cpus, same_run_elsewhere
+from fltp_flower.experiments.runner import run_study
 from fltp_flower.experiments.studies import STUDIES, Study
 from fltp_flower.recording.mcap_log import RoundLog
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import typer
 
 from fltp_flower.config import runs_home
-from fltp_flower.experiments.runner import REPO
+from fltp_flower.experiments.jobs import REPO
 
 experiment_app = typer.Typer(help="The paper's studies: grids of `flwr run` configs, seeds, paired statistics.",
                              no_args_is_help=True)
@@ -82,8 +82,9 @@ def run_cmd(study: str, size: str = "small", seeds: str | None = SEEDS_OPTION,
             cells: str | None = typer.Option(None, help="only these cells, comma-separated, as `fltp experiment list` "
                                              "names them (the report still covers the whole study)")) -> None:
     """Run the study's missing cells x seeds (finished ones, by config hash, are skipped), then its report."""
+    from fltp_flower.experiments.jobs import jobs
     from fltp_flower.experiments.results import write_report
-    from fltp_flower.experiments.runner import jobs, run_study
+    from fltp_flower.experiments.runner import run_study
 
     s, chosen, only = _study(study, size), _seeds(seeds), _names(cells)
     try:

@@ -17,8 +17,8 @@ import pandas as pd
 from scipy import stats
 
 from fltp_flower.data.files import atomic_write_text
+from fltp_flower.experiments.jobs import Job, jobs
 from fltp_flower.experiments.paper import PaperRow, paper_rows
-from fltp_flower.experiments.runner import Job, jobs
 from fltp_flower.experiments.studies import Study
 
 if TYPE_CHECKING:

@@ -10,8 +10,9 @@ import pandas as pd
 import pytest
 import torch
 
+from fltp_flower.experiments.jobs import is_finished, jobs, kept_model_path
 from fltp_flower.experiments.results import write_report
-from fltp_flower.experiments.runner import is_finished, jobs, kept_model_path, run_study
+from fltp_flower.experiments.runner import run_study
 from fltp_flower.experiments.studies import get_study
 
 pytestmark = pytest.mark.slow

@@ -13,7 +13,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from fltp_flower.experiments.runner import is_finished, job_work_dir, jobs, run_study
+from fltp_flower.experiments.jobs import is_finished, job_work_dir, jobs
+from fltp_flower.experiments.runner import run_study
 from fltp_flower.experiments.studies import get_study
 from fltp_flower.recording.mcap_log import read_log, read_metadata
 
@@ -121,7 +122,9 @@ def test_a_stopped_centralized_cell_goes_on_from_its_last_epoch(flower, tmp_path
     """A central cell keeps its checkpoints in its work folder: stopped after epoch 1 of 2 it is resumed there
     (`--resume`: the epoch-1 row kept, epoch 2 trained once); left by other code it starts afresh."""
     from fltp_flower.corpus import ensure_manifest, manifest_path, open_corpus
-    from fltp_flower.experiments.runner import CODE_FILE, Job, code_digest, run_central_job
+    from fltp_flower.experiments.jobs import Job
+    from fltp_flower.experiments.launch import run_central_job
+    from fltp_flower.experiments.resume import CODE_FILE, code_digest
     from fltp_flower.experiments.studies import SMOKE, Cell
 
     cell = Cell("centralized", {**SMOKE, "kind": "central", "epochs": 2}, 4)

@@ -7,6 +7,7 @@ import pandas as pd
 import pytest
 from scipy import stats
 
+from fltp_flower.experiments.jobs import is_finished, jobs
 from fltp_flower.experiments.paper import PaperRow, paper_rows
 from fltp_flower.experiments.results import (
     _central_cv,
@@ -21,7 +22,6 @@ from fltp_flower.experiments.results import (
     stratum_table,
     summary_table,
 )
-from fltp_flower.experiments.runner import is_finished, jobs
 from fltp_flower.experiments.studies import SIZES, STUDIES, Cell, get_study
 
 
@@ -190,7 +190,7 @@ def test_paper_table_sets_relative_changes_side_by_side() -> None:
 
 
 def test_central_cells_use_train_central_on_the_federated_manifest() -> None:
-    from fltp_flower.experiments.runner import Job
+    from fltp_flower.experiments.jobs import Job
 
     cells = {c.name: c for c in get_study("fl-vs-local").cells("small")}
     local = cells["client0-without-fl"]
