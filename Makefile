@@ -11,6 +11,7 @@ export PATH := $(CURDIR)/$(VENV)/bin:$(PATH)
 .PHONY: install run stop test test-fast clean
 
 $(BIN)/fltp: pyproject.toml
+	@$(PY) -c 'import sys; sys.exit("fltp-flower needs Python >= 3.11 (flwr 1.42): try make PY=python3.11 ...") if sys.version_info < (3, 11) else None'
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q torch==2.13.0

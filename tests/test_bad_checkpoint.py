@@ -119,3 +119,17 @@ def test_init_of_another_model_is_refused():
 
     with pytest.raises(DataError, match="a hivt-64 checkpoint, but the run's model is hivt-128"):
         load_init("builtin:hivt-64", "hivt-128")
+
+
+def test_a_run_from_before_a_new_key_resumes_when_the_key_keeps_its_default(tmp_path: Path) -> None:
+    """A config.json written before a run-config key existed (e.g. `loss-sample`) is compared with that key's
+    default: resumable when the key is left at it, refused when it is set otherwise."""
+    import json
+
+    from fltp_flower.serverapp.app import resume_problem
+
+    (tmp_path / "checkpoint.pt").write_bytes(b"x")
+    (tmp_path / "config.json").write_text(json.dumps({"run-config": {"strategy": "fltp-dr", "seed": 1}}))
+    assert resume_problem(tmp_path, {"strategy": "fltp-dr", "seed": 1, "loss-sample": 0}) is None
+    assert "['loss-sample']" in resume_problem(tmp_path, {"strategy": "fltp-dr", "seed": 1, "loss-sample": 8})
+    assert "['seed']" in resume_problem(tmp_path, {"strategy": "fltp-dr", "seed": 2, "loss-sample": 0})

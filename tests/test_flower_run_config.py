@@ -24,6 +24,7 @@ def _name(requirement: str) -> str:
 
 def test_every_dependency_is_left_to_the_launching_environment() -> None:
     deps = {_name(r) for r in PYPROJECT["project"]["dependencies"]}
+    deps |= {_name(r) for extra in PYPROJECT["project"].get("optional-dependencies", {}).values() for r in extra}
     excluded = {_name(r) for r in PYPROJECT["tool"]["uv"]["exclude-dependencies"]}
     assert deps == excluded, f"add to [tool.uv] exclude-dependencies: {sorted(deps - excluded)}; " \
                              f"no longer dependencies: {sorted(excluded - deps)}"

@@ -11,6 +11,7 @@ import json
 import os
 import sys
 import time
+from dataclasses import fields
 from pathlib import Path
 
 import torch
@@ -63,8 +64,13 @@ def resume_problem(out: Path, run_config: dict) -> str | None:
     if not (out / "checkpoint.pt").exists() or not (out / "config.json").exists():
         return "it has no checkpoint.pt/config.json (not a run folder, or no round finished)"
     saved = json.loads((out / "config.json").read_text())["run-config"]
+    defaults = {f.name.replace("_", "-"): f.default for f in fields(RunConfig)}  # keys added since that run
+
+    def value(config: dict, key: str) -> object:
+        return config.get(key, defaults.get(key))
+
     changed = sorted(k for k in set(saved) | set(run_config) if k not in _RESUMABLE_DIFFERENCES
-                     and saved.get(k) != run_config.get(k))
+                     and value(saved, k) != value(run_config, k))
     return f"the run config differs in {changed}; pass the same config plus resume" if changed else None
 
 

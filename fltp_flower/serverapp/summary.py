@@ -47,7 +47,7 @@ def run_summary(log: Mapping[str, Sequence[Mapping[str, Any]]], out: Path) -> st
         lines.append(f"[fltp] after round {last} the model {verdict} constant velocity: minADE {model_ade:.3f} m "
                      f"vs {cv_ade:.3f} m, minFDE {float(evals[last]['minFDE']):.3f} m vs "
                      f"{float(cv['cv/minFDE']):.3f} m")
-    if last is not None and 0 in evals and "minADE" in evals[0]:
+    if last is not None and 0 in evals and all(k in e for e in (evals[0], evals[last]) for k in ("minADE", "minFDE")):
         lines.append(_progress_line(evals[0], evals[last], last))
     lines += _repeat_lines(rules, config)
     lines += [f"[fltp] open the recording: fltp viz open {out}",
@@ -60,7 +60,8 @@ def _progress_line(first: Mapping[str, float], last: Mapping[str, float], last_r
     parts = []
     for key in ("minADE", "minFDE"):
         a, b = float(first[key]), float(last[key])
-        parts.append(f"{key} {a:.3f} -> {b:.3f} m ({b - a:+.3f}, {100 * (b - a) / a:+.0f} %)" if a else key)
+        share = f", {100 * (b - a) / a:+.0f} %" if a else ""
+        parts.append(f"{key} {a:.3f} -> {b:.3f} m ({b - a:+.3f}{share})")
     verb = "improved" if float(last["minADE"]) < float(first["minADE"]) else "did not improve"
     return f"[fltp] over rounds 1-{last_round} the global model {verb}: " + ", ".join(parts)
 

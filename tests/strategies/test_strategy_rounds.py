@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 from flwr.app import ArrayRecord
 from support.grid_inprocess import InProcessGrid
 
@@ -72,6 +73,7 @@ def test_strategy_round_log_matches_its_selector(name: str, tmp_path) -> None:
 def _round1_losses(run_config: dict, tmp_path, name: str) -> dict[int, float]:
     cfg = RunConfig.from_flower(run_config)
     grid = InProcessGrid(app, {n: {"partition-id": n, "num-partitions": NODES} for n in range(NODES)}, run_config)
+    torch.manual_seed(cfg.seed)  # the same start model for every call, whatever ran before
     start = ArrayRecord(model_family(cfg.model).build(dropout=cfg.dropout).state_dict())
     with RoundLog(tmp_path / f"{name}.mcap") as log:
         FLTPStrategy(build_selector(cfg, NODES), seed=cfg.seed, train_config={}, round_log=log).start(
