@@ -133,4 +133,9 @@ def test_simulation_runs_on_a_two_node_ray_cluster(tmp_path: Path) -> None:
         for proc in reversed(nodes):
             _stop(proc)
         shutil.rmtree(ray_dir, ignore_errors=True)
+    for proc in nodes:  # a node killed in `_stop` may take a moment to be reaped on a loaded machine
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            pass
     assert not [proc.pid for proc in nodes if proc.poll() is None]
