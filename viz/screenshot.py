@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import glob
 import os
-import socket
 import tempfile
 import time
 from collections.abc import Callable
@@ -15,6 +14,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from fltp_flower.data.files import atomic_path
+from fltp_flower.flower_processes import free_port
 
 if TYPE_CHECKING:
     from rerun.experimental import ViewerClient
@@ -39,12 +39,6 @@ def viewer_problem() -> str | None:
     return None
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def spawn_headless_viewer() -> ViewerClient:
     """A headless viewer of this environment (`viewer_executable`, so PATH need not hold the venv's bin), attached
     to this process (ended with it or by `quit`), on a free port. ViewerUnavailable when it does not start."""
@@ -58,7 +52,7 @@ def spawn_headless_viewer() -> ViewerClient:
     os.environ.setdefault("WGPU_BACKEND", "vulkan")
     os.environ.setdefault("XDG_RUNTIME_DIR", tempfile.mkdtemp(prefix="rerun-xdg-"))
     try:  # executable_path: rerun's spawn otherwise searches PATH for `rerun`
-        return ViewerClient.spawn(headless=True, port=_free_port(), hide_welcome_screen=True, executable_path=str(exe))
+        return ViewerClient.spawn(headless=True, port=free_port(), hide_welcome_screen=True, executable_path=str(exe))
     except Exception as exc:  # adapter / process start failures
         raise ViewerUnavailable(f"the headless viewer did not start: {exc}") from exc
 

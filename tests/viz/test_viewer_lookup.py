@@ -14,6 +14,7 @@ from pathlib import Path
 
 import pytest
 
+from fltp_flower.flower_processes import free_ports
 from viz.screenshot import viewer_problem
 
 REPO = Path(__file__).resolve().parents[2]
@@ -26,12 +27,6 @@ def _env(**extra: str) -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if k not in ("VIRTUAL_ENV", "RERUN_CLI_PATH")}
     env.update(PATH=STRIPPED_PATH, PYTHONPATH=os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")]), **extra)
     return env
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def test_the_stripped_path_has_no_rerun() -> None:
@@ -72,7 +67,7 @@ def test_screenshot_spawns_the_viewer_without_path() -> None:
 
 
 def test_fltp_viz_open_web_serves_without_the_venv_on_path(runs: list[Path]) -> None:
-    web, grpc = _free_port(), _free_port()
+    web, grpc = free_ports(2)  # two distinct ports
     proc = subprocess.Popen([str(FLTP), "viz", "open", str(runs[0]), "--web", "--web-port", str(web),
                              "--grpc-port", str(grpc)], env=_env(), stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True, start_new_session=True)
