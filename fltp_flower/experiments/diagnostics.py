@@ -15,6 +15,8 @@ from itertools import combinations
 import numpy as np
 import pandas as pd
 
+from fltp_flower.experiments.tables import per_seed_table
+
 Run = tuple[str, int, pd.DataFrame]  # (cell, seed, `RunData.selection`: round, id, rule)
 
 
@@ -49,20 +51,14 @@ def _group(cell: str) -> str:
     return cell.split("/", 1)[1] if "/" in cell else ""
 
 
-def _joined(values: Sequence[float], decimals: int) -> str:
-    return " / ".join("n/a" if math.isnan(v) else f"{v:.{decimals}f}" for v in values)
+def _spread_columns(selection: pd.DataFrame) -> dict[str, float]:
+    s = spread(selection)
+    return {"distinct clients trained": s["distinct clients"], "top client's share of rounds": s["top client's share"]}
 
 
 def spread_table(runs: Sequence[Run], order: Sequence[str]) -> pd.DataFrame:
     """Per cell in `order`: seeds, distinct clients trained and the top client's share of rounds, per seed."""
-    out = []
-    for cell in order:
-        mine = sorted((seed, spread(sel)) for c, seed, sel in runs if c == cell)
-        if mine:
-            out.append({"cell": cell, "seeds": " / ".join(str(s) for s, _ in mine),
-                        "distinct clients trained": _joined([v["distinct clients"] for _, v in mine], 0),
-                        "top client's share of rounds": _joined([v["top client's share"] for _, v in mine], 2)})
-    return pd.DataFrame(out)
+    return per_seed_table(runs, order, _spread_columns, {"top client's share of rounds": 2})
 
 
 def overlap_table(runs: Sequence[Run], order: Sequence[str]) -> pd.DataFrame:
@@ -78,6 +74,6 @@ def overlap_table(runs: Sequence[Run], order: Sequence[str]) -> pd.DataFrame:
         if values:
             finite = [v for v in values if not math.isnan(v)]
             out.append({"cell": a, "with": b, "seeds": " / ".join(map(str, seeds)),
-                        "mean Jaccard per seed": _joined(values, 2),
+                        "mean Jaccard per seed": " / ".join("n/a" if math.isnan(v) else f"{v:.2f}" for v in values),
                         "mean": f"{np.mean(finite):.2f}" if finite else "n/a"})
     return pd.DataFrame(out)

@@ -21,6 +21,7 @@ from fltp_flower.experiments.diagnostics import overlap_table, spread_table
 from fltp_flower.experiments.jobs import Job, jobs
 from fltp_flower.experiments.paper import PaperRow, paper_rows
 from fltp_flower.experiments.studies import Study
+from fltp_flower.experiments.tables import per_seed_table
 
 if TYPE_CHECKING:
     from viz.load import RunData
@@ -260,24 +261,10 @@ def run_cost(timing: pd.DataFrame) -> dict[str, float]:
     return dict(zip(names, values))
 
 
-def _per_seed_table(runs: list[tuple[str, int, pd.DataFrame]], order: list[str],
-                    measure: Callable[[pd.DataFrame], dict[str, float]], decimals: Mapping[str, int]) -> pd.DataFrame:
-    """Per cell in `order` (cells without runs left out), `measure` of each seed's table in seed order, joined
-    "a / b" with `decimals` per key (0 where not given); "n/a" where a value is NaN."""
-    out = []
-    for cell in order:
-        done = sorted(((seed, measure(t)) for c, seed, t in runs if c == cell), key=lambda r: r[0])
-        if done:
-            out.append({"cell": cell, "seeds": " / ".join(str(seed) for seed, _ in done),
-                        **{k: " / ".join("n/a" if math.isnan(v[k]) else f"{v[k]:.{decimals.get(k, 0)}f}"
-                                         for _, v in done) for k in done[0][1]}})
-    return pd.DataFrame(out)
-
-
 def cost_table(timings: list[tuple[str, int, pd.DataFrame]], order: list[str]) -> pd.DataFrame:
     """Per cell, `run_cost` of each seed's run in seed order ("a / b"; "n/a" for a log without timing).
     `timings`: (cell, seed, `RunData.timing`) per federated run."""
-    return _per_seed_table(timings, order, run_cost, {})
+    return per_seed_table(timings, order, run_cost, {})
 
 
 def _cost_section(timings: list[tuple[str, int, pd.DataFrame]], order: list[str]) -> list[str]:
@@ -303,7 +290,7 @@ def run_corpus(clients: pd.DataFrame) -> dict[str, float]:
 def corpus_table(corpora: list[tuple[str, int, pd.DataFrame]], order: list[str]) -> pd.DataFrame:
     """Per cell, `run_corpus` of each seed's run in seed order ("a / b"; "n/a" where a log has no client
     records). `corpora`: (cell, seed, `RunData.clients`) per federated run."""
-    return _per_seed_table(corpora, order, run_corpus, {"mean κ": 3})
+    return per_seed_table(corpora, order, run_corpus, {"mean κ": 3})
 
 
 def _corpus_section(corpora: list[tuple[str, int, pd.DataFrame]], order: list[str]) -> list[str]:
