@@ -281,7 +281,7 @@ def test_the_start_leaves_out_a_vehicle_standing_on_a_walker(walker_on_car):
         assert traffic.pairs.shape[0] == 0  # the guarantee holds from the first step on
 
 
-def test_the_chunk_that_hung_large_completes():
+def test_the_chunk_that_hung_large_completes(monkeypatch):
     """`large`, seed 0, chunk SUBURB/train/5: its third simulation run starts with a pedestrian on a parked car
     (it hung `fltp data generate --preset large` at 25 of 48 chunks)."""
     from fltp_flower.data.synthetic.generate import chunk_scenes, plan_chunks
@@ -297,10 +297,7 @@ def test_the_chunk_that_hung_large_completes():
         original(self, peds_xy)
         left_out.append(before - int(self.active.sum()))
 
-    T._Traffic.leave_out_overlapping = counting
-    try:
-        scenes = chunk_scenes(spec, with_lanes=False)
-    finally:
-        T._Traffic.leave_out_overlapping = original
+    monkeypatch.setattr(T._Traffic, "leave_out_overlapping", counting)
+    scenes = chunk_scenes(spec, with_lanes=False)
     assert len(scenes) == spec.n
     assert left_out[-1] >= 1  # the walker's car was left out at the start (not put back for ever)
