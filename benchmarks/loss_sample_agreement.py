@@ -18,6 +18,7 @@ import time
 
 import numpy as np
 import torch
+from flwr.common.config import parse_config_args
 from scipy import stats
 
 from fltp_flower.clientapp.app import query_sample
@@ -32,15 +33,6 @@ from fltp_flower.training import selection_values
 DEFAULT = 'data="synthetic:large" alpha=0.1 seed=101 val-size=600 f1=0.1 nu=2 batch-size=32'
 
 
-def parse_run_config(text: str) -> dict[str, object]:
-    """`key=value ...` as `flwr run --run-config` takes it (strings quoted, numbers bare)."""
-    out: dict[str, object] = {}
-    for part in text.split():
-        key, value = part.split("=", 1)
-        out[key] = value.strip('"') if value.startswith('"') else (float(value) if "." in value else int(value))
-    return out
-
-
 def selected(cfg: RunConfig, strategy: str, clients: int, values: dict[str, dict[int, float]]) -> set[int]:
     policy = build_selector(RunConfig(**{**cfg.__dict__, "strategy": strategy}), clients)
     return set(policy.select(list(range(clients)), values, 2, np.random.default_rng(cfg.seed)).clients)
@@ -53,7 +45,7 @@ def main() -> None:
     parser.add_argument("--samples", default="16,32,64")
     parser.add_argument("--model", default="", help="checkpoint (init syntax); default: the seeded random model")
     args = parser.parse_args()
-    cfg = RunConfig.from_flower(parse_run_config(args.run_config))
+    cfg = RunConfig.from_flower(parse_config_args([args.run_config]))  # Flower's own `--run-config` parser
     sizes = [int(s) for s in args.samples.split(",")]
     family = model_family(cfg.model)
     torch.manual_seed(cfg.seed)

@@ -15,6 +15,7 @@ from itertools import combinations
 import numpy as np
 import pandas as pd
 
+from fltp_flower.experiments.studies import group_of
 from fltp_flower.experiments.tables import per_seed_table
 
 Run = tuple[str, int, pd.DataFrame]  # (cell, seed, `RunData.selection`: round, id, rule)
@@ -47,10 +48,6 @@ def mean_jaccard(a: pd.DataFrame, b: pd.DataFrame) -> float:
     return float(np.mean([len(sa[r] & sb[r]) / len(sa[r] | sb[r]) if sa[r] | sb[r] else 1.0 for r in common]))
 
 
-def _group(cell: str) -> str:
-    return cell.split("/", 1)[1] if "/" in cell else ""
-
-
 def _spread_columns(selection: pd.DataFrame) -> dict[str, float]:
     s = spread(selection)
     return {"distinct clients trained": s["distinct clients"], "top client's share of rounds": s["top client's share"]}
@@ -67,7 +64,7 @@ def overlap_table(runs: Sequence[Run], order: Sequence[str]) -> pd.DataFrame:
     by = {(c, seed): sel for c, seed, sel in runs}
     out = []
     for a, b in combinations([c for c in order if any(c == r[0] for r in runs)], 2):
-        if _group(a) != _group(b):
+        if group_of(a) != group_of(b):
             continue
         seeds = sorted({s for c, s in by if c == a} & {s for c, s in by if c == b})
         values = [mean_jaccard(by[(a, s)], by[(b, s)]) for s in seeds]

@@ -41,6 +41,11 @@ SMOKE = {"data": "synthetic:tiny", "model": "hivt-64", "num-server-rounds": 2, "
          "batch-size": 16, "lr": 0.003, "alpha": 0.5, "val-size": 12, "eval-interval": 1, "record-scenes": 0}
 
 
+def group_of(cell: str) -> str:
+    """The group of cell "<method>/<group>" ("" for a cell without one)."""
+    return cell.split("/", 1)[1] if "/" in cell else ""
+
+
 @dataclass(frozen=True)
 class Cell:
     """One configuration of a study: `config` overrides the size's base run config; `clients` = C.
@@ -92,7 +97,7 @@ class Study:
 
     def reference_of(self, cell: str, names: list[str]) -> str:
         """The cell `cell` is compared with (see the class docstring)."""
-        group = cell.split("/", 1)[1] if "/" in cell else ""
+        group = group_of(cell)
         candidate = f"{self.reference}/{group}" if group else self.reference
         return candidate if candidate in names else self.reference
 
