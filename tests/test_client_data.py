@@ -55,3 +55,20 @@ def test_query_sample_is_fixed_per_client_and_covers_all_when_large() -> None:
     assert not np.array_equal(a, query_sample(40, 8, seed=1, client_id=4))
     assert not np.array_equal(a, query_sample(40, 8, seed=2, client_id=3))
     assert query_sample(40, 0, 1, 3) is None and query_sample(40, 40, 1, 3) is None  # all scenes
+
+
+def test_a_process_keeps_only_the_last_clients_it_served(vehicle_dir: Path, tmp_path: Path) -> None:
+    from fltp_flower.clientapp import data as client_data
+
+    cfg = RunConfig(data=str(vehicle_dir))
+    nodes = [{"data-dir": str(vehicle_dir), "client-id": c} for c in range(4)]
+    client_data._LOADED.clear()
+    with pytest.warns(UserWarning):
+        first = load_client_data(nodes[0], cfg)
+    assert load_client_data(nodes[0], cfg) is first  # cached
+    for node in nodes[1:]:
+        load_client_data(node, cfg)
+    assert len(client_data._LOADED) == client_data.CACHED_CLIENTS
+    assert [k[1] for k in client_data._LOADED] == [tuple(sorted(n.items())) for n in nodes[-client_data.CACHED_CLIENTS:]]
+    again = load_client_data(nodes[0], cfg)  # dropped, so read again (through the on-disk cache)
+    assert again is not first and again.client_id == 0 and len(again.samples) == len(first.samples)

@@ -9,6 +9,7 @@ with `client-id=<int>` for a vehicle's own scenes (its `train` split is its trai
 from __future__ import annotations
 
 import os
+from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any
 
@@ -34,7 +35,12 @@ class ClientData:
     family: ModelFamily
 
 
-_LOADED: dict[tuple, ClientData] = {}
+_LOADED: OrderedDict[tuple, ClientData] = OrderedDict()
+# The clients a process keeps in memory, least recently used dropped first. A SuperNode serves one vehicle; a
+# simulation actor serves a different client in nearly every message, so an unbounded cache grows with C (at
+# C = 50 five actors held 1-2.5 GB each and Ray's memory monitor killed ClientApps). Reloading goes through the
+# on-disk feature cache.
+CACHED_CLIENTS = 2
 
 
 def _raw_features(corpus: Corpus, seq_ids: list[str]) -> tuple[np.ndarray, str]:
@@ -48,10 +54,12 @@ def _raw_features(corpus: Corpus, seq_ids: list[str]) -> tuple[np.ndarray, str]:
 
 def load_client_data(node_config: dict[str, Any], cfg: RunConfig, run_id: int = 0) -> ClientData:
     """The ClientData of this node, cached in this process by run, node config and data settings. A warm process
-    (Ray actor, deploy/warm_clientapp.py) keeps it from message to message; a new run drops the others' data."""
+    (Ray actor, deploy/warm_clientapp.py) keeps the last `CACHED_CLIENTS` clients from message to message; a new
+    run drops the others' data."""
     key = (run_id, tuple(sorted(node_config.items())), cfg.data, cfg.manifest, cfg.alpha, cfg.seed, cfg.val_size,
            cfg.model, cfg.mixture, cfg.mixture_size)
     if key in _LOADED:
+        _LOADED.move_to_end(key)
         return _LOADED[key]
     for old in [k for k in _LOADED if k[0] != run_id]:
         del _LOADED[old]
@@ -83,6 +91,8 @@ def load_client_data(node_config: dict[str, Any], cfg: RunConfig, run_id: int = 
     if not data.samples or not len(features):
         raise DataError(corpus.root, f"client {cid} has no usable scenes")
     _LOADED[key] = data
+    while len(_LOADED) > CACHED_CLIENTS:
+        _LOADED.popitem(last=False)
     return data
 
 
