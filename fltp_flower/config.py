@@ -50,6 +50,13 @@ class RunConfig:
     bind_node_keys: bool = False  # SuperNode auth: a client id is accepted only from the key it registered with
     init: str = ""  # the initial global model: "" = random (seeded), a checkpoint path, or "builtin:<model>"
     aggregation: str = "fedavg"  # "fedavg" (weights K_c) or "hajek" (K_c / π_c; docs/experiments.md)
+    aggregator: str = "fedavg"  # Flower's strategy that combines the updates (strategies/aggregators.py)
+    aggregator_args: str = ""  # its keyword arguments, "name=value,..." (e.g. "beta=0.2" for fedtrimmedavg)
+    dp: str = "none"  # "none" | "server-fixed" | "client-fixed": Flower's fixed-clipping DP wrapper
+    dp_clip_norm: float = 1.0  # DP clipping norm of each update's change (L2)
+    dp_noise_multiplier: float = 0.0  # DP Gaussian noise: stdv = multiplier x clip norm / k1 on the mean
+    dp_delta: float = 1e-5  # DP: the delta at which the accountant reports epsilon
+    dp_max_epsilon: float = 0.0  # DP: stop before a round would take epsilon past this; 0 = no limit
     mixture: str = ""  # training mixture "p_H,p_M,p_E" of the clients' data (paper Panel A); "" = all of it
     mixture_size: int = 0  # scenes the mixture draws; 0 = the largest its shares allow
     loss_sample: int = 0  # selection values over a fixed, seeded sample of this many of a client's scenes; 0 = all

@@ -24,3 +24,4 @@ LOSS = "loss"
 DURATION = "duration-s"
 SERVER_ROUND = "server-round"
 SEED = "seed"
+PROXIMAL_MU = "proximal-mu"  # train config from Flower's FedProx: the proximal term's weight

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,6 +28,7 @@ class TrainConfig:
     lr: float = 5e-4
     weight_decay: float = 1e-4
     grad_clip: float = 0.0  # 0 = no clipping (the official HiVT does not clip)
+    proximal_mu: float = 0.0  # FedProx: + mu/2 ||w - w_global||^2 on the loss minimised (0 = plain FedAvg)
 
 
 @dataclass(frozen=True)
@@ -80,8 +81,10 @@ def run_epoch(
     seed: int,
     grad_clip: float = 0.0,
     progress: object | None = None,
+    penalty: Callable[[], torch.Tensor] | None = None,
 ) -> tuple[float, int]:
-    """One shuffled pass of training; returns (scene-weighted mean loss, number of steps)."""
+    """One shuffled pass of training; returns (scene-weighted mean loss, number of steps). `penalty()` (FedProx's
+    proximal term) is added to each step's objective, not to the loss reported."""
     model.train()
     device = device_of(model)
     total, count, steps = 0.0, 0, 0
@@ -91,7 +94,7 @@ def run_epoch(
         loss = family.loss(model, batch)
         if not torch.isfinite(loss):
             raise FloatingPointError(f"non-finite training loss {loss.item()} at step {steps}")
-        loss.backward()
+        (loss + penalty() if penalty is not None else loss).backward()
         if grad_clip > 0:
             torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
         optimizer.step()
@@ -107,17 +110,31 @@ def run_epoch(
 def train_local(
     family: ModelFamily, model: torch.nn.Module, samples: Sequence[dict], cfg: TrainConfig, seed: int
 ) -> TrainResult:
-    """ClientUpdate: E epochs of AdamW over the client's samples, a fresh optimiser per call."""
+    """ClientUpdate: E epochs of AdamW over the client's samples, a fresh optimiser per call (with FedProx's
+    proximal term toward the weights it starts from when `cfg.proximal_mu` > 0)."""
     if not samples:
         raise ValueError("train_local: the client has no training samples")
     start = time.perf_counter()
     torch.manual_seed(seed)  # dropout masks
     optimizer = make_optimizer(model, cfg.lr, cfg.weight_decay)
+    penalty = proximal_term(model, cfg.proximal_mu) if cfg.proximal_mu > 0 else None
     loss, steps = math.nan, 0
     for epoch in range(cfg.epochs):
-        loss, n = run_epoch(family, model, optimizer, samples, cfg.batch_size, seed + epoch, cfg.grad_clip)
+        loss, n = run_epoch(family, model, optimizer, samples, cfg.batch_size, seed + epoch, cfg.grad_clip,
+                            penalty=penalty)
         steps += n
     return TrainResult(loss=loss, num_examples=len(samples), duration_s=time.perf_counter() - start, steps=steps)
+
+
+def proximal_term(model: torch.nn.Module, mu: float) -> Callable[[], torch.Tensor]:
+    """FedProx's (mu / 2) ||w - w_0||² over the trainable parameters, w_0 = their values now (the global model)."""
+    params = [p for p in model.parameters() if p.requires_grad]
+    anchor = [p.detach().clone() for p in params]
+
+    def term() -> torch.Tensor:
+        return 0.5 * mu * sum(torch.sum((p - a) ** 2) for p, a in zip(params, anchor, strict=True))
+
+    return term
 
 
 @torch.no_grad()

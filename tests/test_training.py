@@ -186,3 +186,42 @@ def test_loss_query_runs_the_model_once_per_batch_with_the_two_pass_values(tiny_
             sums.update(loc, scale, prob, y, valid)
     separate = sums.compute()
     assert got["nll"] == separate["NLL"] and got["au"] == separate["AU"]
+
+
+def _drift(model: torch.nn.Module, start: list[torch.Tensor]) -> float:
+    return float(sum(torch.sum((p.detach() - s) ** 2) for p, s in zip(model.parameters(), start)) ** 0.5)
+
+
+@pytest.mark.parametrize("name", ["hivt-64", "hpnet-small"])
+def test_fedprox_proximal_term_holds_local_training_near_the_global_model(tiny_corpus, name: str) -> None:
+    """mu = 0 is plain local training, bit for bit; a large mu keeps the weights nearer where they started (the
+    global model), with the same reported-loss definition (the term is not part of the reported loss)."""
+    meta = metadata(tiny_corpus)
+    family = model_family(name)
+    train = samples(tiny_corpus, family, meta[meta["split"] == "train"]["seq_id"].tolist()[:4], "train")
+    results, drifts, models = {}, {}, {}
+    for mu in (None, 0.0, 100.0):
+        torch.manual_seed(0)
+        model = family.build(dropout=0.1)
+        start = [p.detach().clone() for p in model.parameters()]
+        cfg = TrainConfig(epochs=2, batch_size=2, lr=3e-3) if mu is None else \
+            TrainConfig(epochs=2, batch_size=2, lr=3e-3, proximal_mu=mu)
+        results[mu] = train_local(family, model, train, cfg, seed=3)
+        drifts[mu], models[mu] = _drift(model, start), model
+    for a, b in zip(models[None].parameters(), models[0.0].parameters()):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert 0 < drifts[100.0] < drifts[0.0]
+    assert torch.isfinite(torch.tensor(results[100.0].loss))
+
+
+def test_proximal_term_is_half_mu_times_the_squared_distance() -> None:
+    from fltp_flower.training import proximal_term
+
+    model = torch.nn.Linear(3, 2)
+    term = proximal_term(model, mu=0.4)
+    assert float(term()) == 0.0
+    with torch.no_grad():
+        model.weight += 1.0  # 6 entries moved by 1
+    assert float(term()) == pytest.approx(0.5 * 0.4 * 6)
+    term().backward()
+    torch.testing.assert_close(model.weight.grad, torch.full((2, 3), 0.4))

@@ -10,6 +10,7 @@ import numpy as np
 import torch
 from flwr.app import ConfigRecord, Context, Message, MetricRecord, RecordDict
 from flwr.clientapp import ClientApp
+from flwr.supercore.differential_privacy import KEY_CLIPPING_NORM, compute_clip_model_update
 
 from fltp_flower import protocol as P
 from fltp_flower import wire
@@ -41,6 +42,15 @@ def _model(data: ClientData, cfg: RunConfig, msg: Message) -> torch.nn.Module:
 def _reply(msg: Message, metrics: dict[str, int | float | list[float]], **records: object) -> Message:
     content = RecordDict({"metrics": MetricRecord(metrics), **records})  # type: ignore[arg-type]
     return Message(content, reply_to=msg)
+
+
+def clip_update(trained: dict[str, np.ndarray], sent: dict[str, np.ndarray], clipping_norm: float) -> None:
+    """Clip, in place, the update `trained - sent` of the floating-point tensors to L2 norm `clipping_norm`
+    (over all of them together); integer buffers are left as trained."""
+    keys = [k for k, v in trained.items() if np.issubdtype(v.dtype, np.floating)]
+    new = [np.array(trained[k]) for k in keys]
+    compute_clip_model_update(new, [np.asarray(sent[k], dtype=trained[k].dtype) for k in keys], clipping_norm)
+    trained.update(zip(keys, new, strict=True))
 
 
 def client_seed(seed: int, server_round: int, client_id: int) -> int:
@@ -98,16 +108,25 @@ def values(msg: Message, context: Context) -> Message:
 @app.train()
 @injectable("train")  # test-only fault injection (no-op without a `fault` node-config key)
 def train(msg: Message, context: Context) -> Message:
-    """ClientUpdate: E local epochs of AdamW from the global weights; returns weights + scalars."""
+    """ClientUpdate: E local epochs of AdamW from the global weights; returns weights + scalars. With the
+    server's FedProx, its `proximal-mu` adds the proximal term; with client-side DP (`clipping_norm` in the
+    config, sent by Flower's `DifferentialPrivacyClientSideFixedClipping`) the update of the float parameters
+    is clipped to that L2 norm before it leaves (Flower's `compute_clip_model_update`, as its
+    `fixedclipping_mod` does; the mod itself would also scale the packed uint8 layout)."""
     cfg, data = _setup(context)
     model = _model(data, cfg, msg)
     config = msg.content["config"]
     seed = client_seed(int(config[P.SEED]), int(config[P.SERVER_ROUND]), data.client_id)
+    mu = float(config.get(P.PROXIMAL_MU, 0.0))  # type: ignore[arg-type]
     result = train_local(data.family, model, data.samples,
-                         TrainConfig(cfg.local_epochs, cfg.batch_size, cfg.lr, cfg.weight_decay), seed)
+                         TrainConfig(cfg.local_epochs, cfg.batch_size, cfg.lr, cfg.weight_decay, proximal_mu=mu),
+                         seed)
+    trained = {k: v.detach().cpu().numpy() for k, v in model.state_dict().items()}
+    if KEY_CLIPPING_NORM in config:
+        clip_update(trained, wire.unpack(msg.content["arrays"]), float(config[KEY_CLIPPING_NORM]))  # type: ignore[arg-type]
     return _reply(msg, {P.CLIENT_ID: data.client_id, P.NUM_EXAMPLES: result.num_examples,
                         P.LOSS: float(result.loss), P.DURATION: float(result.duration_s)},
-                  arrays=wire.pack_like({k: v.detach().cpu().numpy() for k, v in model.state_dict().items()},
+                  arrays=wire.pack_like(trained,
                                         msg.content["arrays"]))
 
 

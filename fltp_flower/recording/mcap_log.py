@@ -2,12 +2,14 @@
 
 Topics (schemas in `SCHEMAS`, documented in docs/mcap-schema.md):
   /fl/run               config, versions, seed (once)
+  /fl/aggregation       how updates are combined: aggregator, its parameters, DP settings (once)
   /fl/clients           per-client K_c, κ̄_c, city (once, after the complexity protocol)
   /fl/round/candidates  the query pool and every value used by the selector
   /fl/round/selection   the selected ids and the rule that chose each
   /fl/round/train       per-client loss, examples, duration
   /fl/round/eval        server-side validation metrics, overall and per stratum
   /fl/round/failures    clients that errored, timed out or sent a rejected update
+  /fl/round/privacy     the DP accountant's cumulative epsilon at delta after the round (DP runs with one)
 
 `RoundLog.flush()` after every round ends the open chunk and fsyncs, so a killed run keeps every finished round;
 `read_log()` reads a finished file and recovers a torn one.
@@ -45,6 +47,16 @@ def _obj(props: dict[str, Any], required: list[str] | None = None) -> dict[str, 
 _CLIENT_VALUE = _obj({"id": _INT, "value": _NUM, "num_examples": _INT}, ["id", "value"])
 SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
     "/fl/run": ("fltp.Run", _obj({"config": {"type": "object"}, "versions": {"type": "object"}, "seed": _INT})),
+    "/fl/aggregation": (
+        "fltp.Aggregation",
+        _obj({"weighting": {"type": "string"}, "aggregator": {"type": "string"}, "params": {"type": "object"},
+              "dp": {"type": "string"}, "clip_norm": _NUM, "noise_multiplier": _NUM, "num_sampled_clients": _INT,
+              "noise_stdv": _NUM, "accountant": {"type": "object"}}, ["weighting", "aggregator", "params", "dp"]),
+    ),
+    "/fl/round/privacy": (
+        "fltp.Privacy",
+        _obj({"round": _INT, "epsilon": _NUM, "delta": _NUM, "releases": _INT}, ["round", "epsilon", "delta"]),
+    ),
     "/fl/clients": (
         "fltp.Clients",
         _obj({"clients": {"type": "array", "items": _obj(

@@ -17,6 +17,7 @@ from pathlib import Path
 import torch
 from flwr.app import ArrayRecord, Context
 from flwr.serverapp import Grid, ServerApp
+from flwr.serverapp.exception import PrivacyBudgetExhausted
 
 from fltp_flower import __version__
 from fltp_flower.central import save_atomic
@@ -172,7 +173,7 @@ def main(grid: Grid, context: Context) -> None:
                 grid, arrays, num_rounds=cfg.num_server_rounds,
                 round_end=lambda r, a, s: save_round(r, a, s, state, val, round_log, out),
             )
-        except TooFewClientsError as exc:
+        except (TooFewClientsError, PrivacyBudgetExhausted) as exc:
             print(f"[fltp] stopped: {exc}. Outputs of the finished rounds are in {out}", flush=True)
             return
         finally:

@@ -15,12 +15,13 @@ import numpy as np
 from flwr.app import Array, ArrayRecord, ConfigRecord, Message, RecordDict
 from flwr.common import log
 from flwr.serverapp import Grid
-from flwr.serverapp.strategy import FedAvg, Result
+from flwr.serverapp.strategy import FedAvg, Result, Strategy
 
 from fltp_flower import protocol as P
 from fltp_flower import wire
 from fltp_flower.data.complexity import NormConstants
 from fltp_flower.recording.mcap_log import RoundLog
+from fltp_flower.strategies import aggregators as A
 from fltp_flower.strategies import reports as R
 from fltp_flower.strategies.aggregate import RunningFedAvg, flatten, float_arrays, validate_update
 from fltp_flower.strategies.messaging import in_flight_limit, send_and_receive
@@ -70,6 +71,7 @@ class FLTPStrategy(FedAvg):
         poll_interval: float = 0.1,
         pack_arrays: bool = True,
         max_in_flight: int = 0,
+        aggregator: Strategy | None = None,
     ) -> None:
         """`partition_sizes` (client id -> scenes of its manifest partition) when the server knows the
         federation is that manifest: describe then refuses other ids and a K_c above the size.
@@ -80,9 +82,17 @@ class FLTPStrategy(FedAvg):
         `poll_interval`: seconds between pulls of replies (Flower's deployment grid waits 3 s).
         `pack_arrays`: send the weights as one Array per dtype (fltp_flower.wire: 3–4 message objects instead
         of one per tensor); False for a ClientApp that reads one Array per tensor. Replies may use either form.
-        `max_in_flight`: messages of a phase pushed and not yet answered at a time (`in_flight_limit`)."""
+        `max_in_flight`: messages of a phase pushed and not yet answered at a time (`in_flight_limit`).
+        `aggregator`: a Message-API Flower strategy (FedProx, FedAdam, FedTrimmedAvg, Krum, a DP wrapper, ...)
+        whose `configure_train` / `aggregate_train` combine the selected clients' validated updates
+        (`aggregators`); None = the built-in streaming sample-weighted FedAvg."""
         if aggregation not in AGGREGATIONS:
             raise ValueError(f"aggregation must be one of {AGGREGATIONS}, got {aggregation!r}")
+        if aggregator is not None:
+            A.inner(aggregator)  # a FedAvg-family strategy, possibly inside DP wrappers, else ValueError
+            problem = A.hajek_problem(aggregator) if aggregation == "hajek" else None
+            if problem:
+                raise ValueError(f"aggregation 'hajek' cannot be used with this aggregator: {problem}")
         super().__init__(fraction_train=1.0, fraction_evaluate=1.0, min_available_nodes=1, min_train_nodes=1,
                          min_evaluate_nodes=0)
         self.fraction_evaluate = 0.0  # no federated evaluation (set here: FedAvg warns about 0.0 in __init__)
@@ -102,6 +112,7 @@ class FLTPStrategy(FedAvg):
                                                                      partition_sizes.items()}
         self.bind_node_keys = bind_node_keys
         self.aggregation = aggregation
+        self.aggregator = aggregator
         self.clients: dict[int, ClientInfo] = {}
         self.norm: NormConstants | None = None
         self.start_round = 1  # > 1 when resuming
@@ -344,10 +355,12 @@ class FLTPStrategy(FedAvg):
     def _train(self, grid: Grid, server_round: int, arrays: ArrayRecord, selected: list[int],
                pi: Mapping[int, float] | None = None) -> ArrayRecord:
         """Train `selected`, validate their updates, aggregate: weights K_c, or K_c / π_c with `pi` (Hájek).
-        Each update is checked and folded into the running FedAvg as its reply is taken (in client-id order),
-        so the server holds one accumulator and at most `HELD_PER_IN_FLIGHT` × `max-in-flight` replies, not k1 models."""
+        With the built-in FedAvg each update is checked and folded into the running mean as its reply is taken
+        (in client-id order), so the server holds one accumulator and at most `HELD_PER_IN_FLIGHT` ×
+        `max-in-flight` replies, not k1 models. With a Flower `aggregator` the validated updates (float arrays)
+        are kept and handed to its `aggregate_train` (under DP with equal weights); integer buffers always
+        stay the global model's."""
         cfg = ConfigRecord({**self.train_config, P.SERVER_ROUND: server_round, P.SEED: self.seed})
-        content = RecordDict({"arrays": self._wire(arrays), "config": cfg})
         nodes = {c: self.clients[c].node_id for c in selected}
         reference = {k: v.numpy() for k, v in arrays.items()}
         float_keys = float_arrays(reference)
@@ -355,14 +368,29 @@ class FLTPStrategy(FedAvg):
         counts = [self.clients[c].num_examples for c in order]  # a reply must report the registered K_c
         weights = dict(zip(order, counts if pi is None else hajek_weights(counts, [pi[c] for c in order]),
                            strict=True))
-        running = RunningFedAvg(reference, [weights[c] for c in order], float_keys)
+        agg = self.aggregator
+        if agg is not None and order:
+            try:
+                cfg = A.configure(agg, server_round, {k: reference[k] for k in float_keys}, cfg,
+                                  [nodes[c] for c in order])
+            except ValueError as exc:  # DP accounting calibrated for k1 clients, fewer selected
+                raise TooFewClientsError(f"round {server_round}: {exc}") from None
+            if A.dp_wrapper(agg) is not None:
+                weights = dict.fromkeys(order, 1.0)  # DP: noise calibrated to clip_norm / k1 needs equal weights
+        content = RecordDict({"arrays": self._wire(arrays), "config": cfg})
+        running = RunningFedAvg(reference, [weights[c] for c in order], float_keys) if agg is None else None
+        kept: dict[int, dict[str, np.ndarray]] = {}
 
         def prepare(cid: int, rec: RecordDict) -> tuple[str | None, Any]:
-            """As the reply is taken: its arrays decoded and checked, then folded into the running FedAvg."""
+            """As the reply is taken: its arrays decoded and checked, then folded into the running FedAvg (or
+            kept for the aggregator)."""
             reason, update, scalars = _check_train_reply(rec, reference, self.max_update_norm,
                                                          self.clients[cid].num_examples)
             if reason is None:
-                running.add(flatten(update, float_keys), weights[cid])
+                if running is not None:
+                    running.add(flatten(update, float_keys), weights[cid])
+                else:
+                    kept[cid] = {k: update[k] for k in float_keys}
             return reason, (None if reason else scalars)
 
         start = time.perf_counter()
@@ -375,13 +403,24 @@ class FLTPStrategy(FedAvg):
         self._record_failures(server_round, "train", failed)
         self.selector.observe(server_round, {LOSS: {r["id"]: r["loss"] for r in results},
                                              NUM_EXAMPLES: {r["id"]: float(r["num_examples"]) for r in results}})
-        if not results:
+        new: dict[str, np.ndarray] | None = None
+        if results and running is not None:
+            new = running.result()
+        elif results and agg is not None:
+            ids = sorted(kept)
+            seed = int(np.random.SeedSequence([self.seed, server_round, 0xA66]).generate_state(1)[0])
+            got = A.aggregate(agg, server_round, [kept[c] for c in ids], [weights[c] for c in ids], seed)
+            if got is not None:
+                new = {k: (got[k].astype(ref.dtype) if k in got else np.array(ref, copy=True))
+                       for k, ref in reference.items()}
+            spent = A.privacy_spent(agg)
+            if spent is not None:
+                self._record("/fl/round/privacy", {"round": server_round, **spent})
+        self.timing["aggregate_s"] = time.perf_counter() - start  # the train record and the aggregate
+        if new is None:
             log(WARNING, "round %d: no usable update; the global model is kept", server_round)
-            self.timing["aggregate_s"] = time.perf_counter() - start
             return arrays
-        new = ArrayRecord({k: Array(v) for k, v in running.result().items()})
-        self.timing["aggregate_s"] = time.perf_counter() - start  # the train record and FedAvg's result
-        return new
+        return ArrayRecord({k: Array(v) for k, v in new.items()})
 
     # --------------------------------------------------------------- the loop
     def start(  # type: ignore[override]
@@ -393,6 +432,10 @@ class FLTPStrategy(FedAvg):
         checkpoint, log flush). The complexity protocol runs before the first round."""
         result = Result()
         arrays = initial_arrays
+        if self.start_round == 1:
+            self._record("/fl/aggregation", {"weighting": self.aggregation, **(
+                A.describe(self.aggregator) if self.aggregator is not None else
+                {"aggregator": "FedAvg (built-in, streaming)", "params": {}, "dp": "none"})})
         self.register(grid, 0)
         if round_end is not None and self.start_round == 1:
             round_end(0, arrays, self)
@@ -409,13 +452,15 @@ class FLTPStrategy(FedAvg):
     def state_dict(self) -> dict[str, Any]:
         return {"rng": self.rng.bit_generator.state, "selector": self.selector.state_dict(),
                 "clients": {c: asdict(i) for c, i in self.clients.items()},
-                "norm": None if self.norm is None else self.norm.to_dict()}
+                "norm": None if self.norm is None else self.norm.to_dict(),
+                "aggregator": A.state_dict(self.aggregator)}
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         self.rng.bit_generator.state = state["rng"]
         self.selector.load_state_dict(state["selector"])
         self.clients = {int(c): ClientInfo(**i) for c, i in state["clients"].items()}
         self.norm = None if state["norm"] is None else NormConstants.from_dict(state["norm"])
+        A.load_state_dict(self.aggregator, state.get("aggregator", {}))
 
 
 def _check_train_reply(

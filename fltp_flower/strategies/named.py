@@ -26,6 +26,7 @@ from flwr.serverapp.strategy import Result
 from fltp_flower.config import RunConfig
 from fltp_flower.recording.mcap_log import RoundLog
 from fltp_flower.strategies import selectors as sel
+from fltp_flower.strategies.aggregators import make_aggregator, parse_args
 from fltp_flower.strategies.fltp import FLTPStrategy, RoundHook, TooFewClientsError
 from fltp_flower.strategies.selectors import (
     BaseSelector,
@@ -91,7 +92,8 @@ class SelectionStrategy(FLTPStrategy):
         min_available_nodes: nodes to wait for (up to `wait_for_nodes_s`) and the fewest clients a round
             runs with (else `TooFewClientsError`).
         wait_for_nodes_s: how long to wait for `min_available_nodes` nodes before each registration.
-        options: further `FLTPStrategy` keyword arguments (e.g. the report checks' `partition_sizes`).
+        options: further `FLTPStrategy` keyword arguments (e.g. the report checks' `partition_sizes`, or
+            `aggregator`: a Flower strategy such as `FedAdam(eta=0.01)` that combines the updates).
     """
 
     strategy_name: ClassVar[str] = ""  # the run config's `strategy` value (SELECTORS key)
@@ -159,6 +161,11 @@ class SelectionStrategy(FLTPStrategy):
     def from_run_config(cls, cfg: RunConfig, num_clients: int, **kwargs: Any) -> SelectionStrategy:
         """The strategy this app's run config describes, for C = `num_clients` (seed from the config;
         `kwargs` = the other constructor arguments)."""
+        if "aggregator" not in kwargs:
+            kwargs["aggregator"] = make_aggregator(
+                cfg.aggregator, parse_args(cfg.aggregator_args), dp=cfg.dp, clip_norm=cfg.dp_clip_norm,
+                noise_multiplier=cfg.dp_noise_multiplier, num_selected=num_selected(cfg.f1, num_clients),
+                num_clients=num_clients, delta=cfg.dp_delta, max_epsilon=cfg.dp_max_epsilon)
         return cls(num_clients=num_clients, seed=cfg.seed, **cls.config_kwargs(cfg), **kwargs)
 
     def _record(self, topic: str, message: dict[str, Any]) -> None:

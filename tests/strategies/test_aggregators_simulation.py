@@ -1,0 +1,141 @@
+"""FLTP-DR over each of Flower's aggregators and DP wrappers, end to end through Flower's simulation engine: the
+app's real ServerApp `main` (once per configuration, in one simulation) and its real ClientApp handlers on the tiny
+built-in city. The same seed gives the same initial model, the same round-1 selection and the same local updates
+in every configuration, so the aggregates can be compared with each other."""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from flwr.app import Context, RecordDict
+from flwr.serverapp import Grid, ServerApp
+from support import tiny_client_app
+
+from fltp_flower.flower_processes import QUIET_FLOWER_ENV
+from fltp_flower.models.registry import model_family
+from fltp_flower.recording.mcap_log import read_log
+from fltp_flower.serverapp.app import main as fltp_main
+
+pytestmark = pytest.mark.slow
+SERVER = {**tiny_client_app.CLIENT_CONFIG, "strategy": "fltp-dr", "f1": 0.75, "nu": 1, "num-server-rounds": 1,
+          "val-size": 8, "record-scenes": 0}
+CLIP = 0.05  # client-side DP clipping norm, far below the unclipped update's norm
+CONFIGS: dict[str, dict[str, object]] = {
+    "builtin": {},
+    "fedavg": {"aggregator": "fedavg", "aggregator-args": "fraction_evaluate=0.0"},  # Flower's own FedAvg
+    "fedprox": {"aggregator": "fedprox", "aggregator-args": "proximal_mu=1.0"},
+    "fedadam": {"aggregator": "fedadam"},
+    "fedyogi": {"aggregator": "fedyogi"},
+    "fedadagrad": {"aggregator": "fedadagrad"},
+    "fedavgm": {"aggregator": "fedavgm"},
+    "fedmedian": {"aggregator": "fedmedian"},
+    "fedtrimmedavg": {"aggregator": "fedtrimmedavg", "aggregator-args": "beta=0.34"},  # drops 1 of 3 each side
+    "krum": {"aggregator": "krum", "aggregator-args": "num_malicious_nodes=0"},
+    "multikrum": {"aggregator": "multikrum", "aggregator-args": "num_malicious_nodes=0,num_nodes_to_select=3"},
+    "bulyan": {"aggregator": "bulyan", "aggregator-args": "num_malicious_nodes=0"},
+    "dp-server": {"dp": "server-fixed", "dp-clip-norm": 1.0, "dp-noise-multiplier": 0.5},
+    "dp-client": {"dp": "client-fixed", "dp-clip-norm": CLIP, "dp-noise-multiplier": 0.0},
+}
+CLASS = {"builtin": "FedAvg (built-in, streaming)", "fedavg": "FedAvg", "fedprox": "FedProx", "fedadam": "FedAdam",
+         "fedyogi": "FedYogi", "fedadagrad": "FedAdagrad", "fedavgm": "FedAvgM", "fedmedian": "FedMedian",
+         "fedtrimmedavg": "FedTrimmedAvg", "krum": "Krum", "multikrum": "MultiKrum", "bulyan": "Bulyan",
+         "dp-server": "FedAvg", "dp-client": "FedAvg"}
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """Each configuration's output folder, after one FLTP-DR round on 4 simulated vehicles (3 trained)."""
+    from flwr.simulation import run_simulation
+
+    root = tmp_path_factory.mktemp("aggregators")
+    server = ServerApp()
+
+    @server.main()
+    def main(grid: Grid, context: Context) -> None:
+        for name, extra in CONFIGS.items():
+            run_config = {**SERVER, **extra, "output-dir": str(root / name)}
+            fltp_main(grid, Context(run_id=context.run_id, node_id=context.node_id, node_config={},
+                                    state=RecordDict(), run_config=run_config))
+
+    with pytest.MonkeyPatch.context() as mp:
+        for key, value in {**QUIET_FLOWER_ENV, "OMP_NUM_THREADS": "1"}.items():
+            mp.setenv(key, value)
+        mp.setenv("PYTHONPATH", os.environ.get("PYTHONPATH", ""))  # Ray's backend rewrites it; restored after
+        run_simulation(server_app=server, client_app=tiny_client_app.app, num_supernodes=4,
+                       backend_config={"client_resources": {"num_cpus": 1, "num_gpus": 0.0},
+                                       "init_args": {"num_cpus": 2}})
+    out = {}
+    for name in CONFIGS:
+        found = sorted((root / name).glob("*/final_model.pt"))
+        assert len(found) == 1, f"{name}: the run did not finish ({list((root / name).glob('*/*'))})"
+        out[name] = found[0].parent
+    return out
+
+
+def _flat(state: dict[str, torch.Tensor]) -> np.ndarray:
+    return np.concatenate([v.numpy().ravel().astype(np.float64) for v in state.values() if v.is_floating_point()])
+
+
+def _final(run: Path) -> np.ndarray:
+    return _flat(torch.load(run / "final_model.pt"))
+
+
+def _initial() -> np.ndarray:
+    torch.manual_seed(int(SERVER["seed"]))  # as the ServerApp builds it
+    return _flat(model_family(str(SERVER["model"])).build(dropout=0.1).state_dict())
+
+
+def test_every_aggregator_and_dp_mode_runs_fltp_dr_with_the_same_selection(runs: dict[str, Path]) -> None:
+    picks = {}
+    for name, run in runs.items():
+        log = read_log(run / "rounds.mcap")
+        (agg,) = log["/fl/aggregation"]
+        assert agg["aggregator"] == CLASS[name], name
+        assert agg["dp"] == {"dp-server": "server-fixed", "dp-client": "client-fixed"}.get(name, "none"), name
+        assert not log["/fl/round/failures"], (name, log["/fl/round/failures"])
+        (selection,) = [m for m in log["/fl/round/selection"] if m["round"] == 1]
+        rules = sorted(x["rule"] for x in selection["rules"])
+        assert rules == ["top-complexity", "top-loss", "top-loss"], (name, rules)
+        (train,) = [m for m in log["/fl/round/train"] if m["round"] == 1]
+        assert sorted(x["id"] for x in train["clients"]) == sorted(x["id"] for x in selection["rules"])
+        picks[name] = sorted(x["id"] for x in selection["rules"])
+        final = _final(run)
+        assert np.isfinite(final).all(), name
+        assert all(math.isfinite(m["metrics"]["minADE"]) for m in log["/fl/round/eval"])
+    assert len({tuple(p) for p in picks.values()}) == 1, picks  # who trains does not depend on how they combine
+
+
+def test_the_aggregates_relate_as_their_maths_says(runs: dict[str, Path]) -> None:
+    initial, final = _initial(), {name: _final(run) for name, run in runs.items()}
+    step = {name: float(np.linalg.norm(f - initial)) for name, f in final.items()}
+    assert step["builtin"] > 0
+    # Flower's FedAvg on the validated updates is the built-in streaming weighted mean
+    np.testing.assert_allclose(final["fedavg"], final["builtin"], rtol=0, atol=1e-6)
+    # the proximal term (mu = 1) holds each client nearer the global model
+    assert step["fedprox"] < step["builtin"]
+    # a trimmed mean that drops one of three on each side is the median
+    np.testing.assert_allclose(final["fedtrimmedavg"], final["fedmedian"], rtol=0, atol=1e-6)
+    # Bulyan without malicious nodes averages all three, as MultiKrum keeping all three does
+    np.testing.assert_allclose(final["bulyan"], final["multikrum"], rtol=0, atol=1e-6)
+    for name in ("fedadam", "fedyogi", "fedadagrad", "fedmedian", "krum", "multikrum", "dp-server"):
+        assert not np.allclose(final[name], final["builtin"], rtol=0, atol=1e-6), name  # a different rule
+    # client-side clipping: every update clipped to CLIP on the vehicle, so their mean moves at most CLIP
+    assert step["builtin"] > 2 * CLIP and step["dp-client"] <= CLIP * (1 + 1e-4)
+
+
+def test_dp_runs_record_their_settings_and_the_accounted_epsilon(runs: dict[str, Path]) -> None:
+    log = read_log(runs["dp-server"] / "rounds.mcap")
+    (agg,) = log["/fl/aggregation"]
+    assert agg["clip_norm"] == 1.0 and agg["noise_multiplier"] == 0.5 and agg["num_sampled_clients"] == 3
+    assert agg["noise_stdv"] == pytest.approx(0.5 * 1.0 / 3)
+    assert agg["accountant"]["sampling"] == "no-amplification" and agg["accountant"]["population"] == 4
+    (spent,) = log["/fl/round/privacy"]
+    assert spent["round"] == 1 and spent["releases"] == 1 and 0 < spent["epsilon"] < math.inf
+    client = read_log(runs["dp-client"] / "rounds.mcap")
+    assert client["/fl/aggregation"][0]["accountant"]["method"] == "none"  # no noise: clipping only, no epsilon
+    assert not client["/fl/round/privacy"]
