@@ -53,6 +53,8 @@ class RunConfig:
     mixture: str = ""  # training mixture "p_H,p_M,p_E" of the clients' data (paper Panel A); "" = all of it
     mixture_size: int = 0  # scenes the mixture draws; 0 = the largest its shares allow
     loss_sample: int = 0  # selection values over a fixed, seeded sample of this many of a client's scenes; 0 = all
+    # operator identity (issue 27)
+    node_ids: str = ""  # operator's "client_id,key" file (strategies/identity.py): id from SuperNode key; "" = off
 
     def mixture_tuple(self) -> tuple[float, float, float] | None:
         """`mixture` as (p_H, p_M, p_E), None when empty; ValueError naming the key when malformed."""

@@ -80,7 +80,7 @@ SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
     "/fl/round/failures": (
         "fltp.Failures",
         _obj({"round": _INT, "phase": {"type": "string"}, "failures": {"type": "array", "items": _obj(
-            {"id": _INT, "reason": {"type": "string"}}, ["id", "reason"])}}),
+            {"id": _INT, "reason": {"type": "string"}, "claimed_id": _INT}, ["id", "reason"])}}),
     ),
 }
 

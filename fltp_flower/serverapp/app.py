@@ -31,6 +31,7 @@ from fltp_flower.recording.rerun_log import open_run_recorder
 from fltp_flower.serverapp.run import RunState, evaluation_set, load_checkpoint, save_round
 from fltp_flower.serverapp.summary import run_summary
 from fltp_flower.strategies.fltp import TooFewClientsError
+from fltp_flower.strategies.identity import NodeIdsError, load_node_ids
 from fltp_flower.strategies.named import strategy_class
 from fltp_flower.strategies.reports import partition_sizes, simulated
 from fltp_flower.strategies.selectors.inclusion import supports_inclusion
@@ -111,6 +112,17 @@ def main(grid: Grid, context: Context) -> None:
     except ValueError as exc:
         print(f"[fltp] cannot start: {exc}", flush=True)
         return
+    node_ids = None
+    if cfg.node_ids:  # the operator's SuperNode key -> client id table, checked before anything is written
+        try:
+            if simulated(grid):
+                raise NodeIdsError("node-ids needs a deployment with SuperNode authentication (simulated nodes "
+                                   "have random keys)")
+            node_ids = load_node_ids(cfg.node_ids)
+        except NodeIdsError as exc:
+            print(f"[fltp] cannot start: {exc}", flush=True)
+            return
+        print(f"[fltp] client ids from SuperNode keys: {len(node_ids)} in {cfg.node_ids}", flush=True)
     checkpoint, init = None, None
     if cfg.init and not cfg.resume:  # checked before anything is written or waited for
         try:
@@ -149,7 +161,7 @@ def main(grid: Grid, context: Context) -> None:
         try:
             strategy = strategy_class(cfg.strategy).from_run_config(
                 cfg, num_clients, round_log=round_log, query_timeout=cfg.round_timeout,
-                max_update_norm=cfg.max_update_norm, bind_node_keys=cfg.bind_node_keys,
+                max_update_norm=cfg.max_update_norm, bind_node_keys=cfg.bind_node_keys, node_ids=node_ids,
                 partition_sizes=partition_sizes(state.manifest.clients) if cfg.manifest or simulated(grid) else None,
                 aggregation=cfg.aggregation, max_in_flight=cfg.max_in_flight)
             if cfg.aggregation == "hajek" and not supports_inclusion(strategy.selector, num_clients):

@@ -23,6 +23,7 @@ from fltp_flower.data.complexity import NormConstants
 from fltp_flower.recording.mcap_log import RoundLog
 from fltp_flower.strategies import reports as R
 from fltp_flower.strategies.aggregate import RunningFedAvg, flatten, float_arrays, validate_update
+from fltp_flower.strategies.identity import key_claim_problem
 from fltp_flower.strategies.messaging import in_flight_limit, send_and_receive
 from fltp_flower.strategies.selectors import KAPPA, LOSS, NUM_EXAMPLES, BaseSelector
 from fltp_flower.strategies.selectors.inclusion import hajek_weights, inclusion
@@ -66,6 +67,7 @@ class FLTPStrategy(FedAvg):
         wait_for_nodes_s: float = 60.0,
         partition_sizes: Mapping[int, int] | None = None,
         bind_node_keys: bool = False,
+        node_ids: Mapping[str, int] | None = None,
         aggregation: str = "fedavg",
         poll_interval: float = 0.1,
         pack_arrays: bool = True,
@@ -75,6 +77,8 @@ class FLTPStrategy(FedAvg):
         federation is that manifest: describe then refuses other ids and a K_c above the size.
         `bind_node_keys` (deployment with SuperNode authentication): a client id, once registered from a
         SuperNode public key, is accepted only from that key (docs/threat-model.md).
+        `node_ids` (the operator's SuperNode key sha256 -> client id, `identity.load_node_ids`): a node may
+        claim only the id its key is listed with (supersedes `bind_node_keys`).
         `aggregation`: "fedavg" (weights K_c) or "hajek" (weights K_c / π_c, π_c the probability that the
         round's rule selects c; recorded in the round log; docs/experiments.md).
         `poll_interval`: seconds between pulls of replies (Flower's deployment grid waits 3 s).
@@ -101,6 +105,7 @@ class FLTPStrategy(FedAvg):
         self.partition_sizes = None if partition_sizes is None else {int(c): int(n) for c, n in
                                                                      partition_sizes.items()}
         self.bind_node_keys = bind_node_keys
+        self.node_ids = None if node_ids is None else dict(node_ids)
         self.aggregation = aggregation
         self.clients: dict[int, ClientInfo] = {}
         self.norm: NormConstants | None = None
@@ -166,13 +171,18 @@ class FLTPStrategy(FedAvg):
         if self.round_log is not None:
             self.round_log.log(topic, message)
 
-    def _record_failures(self, server_round: int, phase: str, failed: Mapping[int, str]) -> None:
+    def _record_failures(self, server_round: int, phase: str, failed: Mapping[int, str],
+                         claimed: Mapping[int, int] | None = None) -> None:
+        """Log and record `failed` (id -> reason); `claimed` (id -> the client id its reply claimed) adds
+        `claimed_id` where known (describe)."""
         if not failed:
             return
+        claimed = claimed or {}
         for cid, reason in sorted(failed.items()):
             log(WARNING, "round %d %s: client %d left out: %s", server_round, phase, cid, reason)
-        self._record("/fl/round/failures", {"round": server_round, "phase": phase,
-                                            "failures": [{"id": c, "reason": r} for c, r in sorted(failed.items())]})
+        self._record("/fl/round/failures", {"round": server_round, "phase": phase, "failures": [
+            {"id": c, "reason": r, **({"claimed_id": claimed[c]} if c in claimed else {})}
+            for c, r in sorted(failed.items())]})
 
     # ------------------------------------------------------- complexity protocol
     def _wait_for_nodes(self, grid: Grid) -> list[int]:
@@ -199,17 +209,24 @@ class FLTPStrategy(FedAvg):
         placeholder = {-(i + 1): n for i, n in enumerate(node_ids)}
         ok, failed = self._ask(grid, placeholder, P.DESCRIBE, content, check_id=False, timeout=self.query_timeout)
         described: dict[int, R.Description] = {}  # by node id
+        claimed: dict[int, int] = {}  # node id -> the client id its reply claims (recorded with a refusal)
         for pid, rec in ok.items():
+            metrics = rec.metric_records.get("metrics") or {}
             try:
-                described[placeholder[pid]] = R.describe_reply(
-                    rec.metric_records.get("metrics") or {}, rec.config_records.get("config"), self.partition_sizes)
+                described[placeholder[pid]] = R.describe_reply(metrics, rec.config_records.get("config"),
+                                                               self.partition_sizes)
+                claimed[placeholder[pid]] = described[placeholder[pid]].client_id
             except R.ReportError as exc:
                 failed[pid] = str(exc)
+                try:
+                    claimed[placeholder[pid]] = R.reply_client_id(metrics)
+                except R.ReportError:
+                    pass
         # not yet known by client id: these failures are recorded under the Flower node id
         online = set(grid.get_node_ids() if online_nodes is None else online_nodes)
         fresh, refused = self._bind(grid, described, online)
         self._record_failures(server_round, "describe", {**{placeholder[p]: r for p, r in failed.items()},
-                                                         **refused})
+                                                         **refused}, claimed)
         if not fresh:
             return
         if self.norm is None:
@@ -239,19 +256,26 @@ class FLTPStrategy(FedAvg):
 
     def _bind(self, grid: Grid, described: Mapping[int, R.Description], online: set[int]
               ) -> tuple[list[int], dict[int, str]]:
-        """Bind each described node to the client id it claims: (new client ids, node id -> why refused). A
-        claim is refused while another online node holds the id, when several new nodes claim it at once,
-        with `bind_node_keys` when the id was registered from another SuperNode key, and when a returning
-        client's K_c differs from the one it registered with. A new client gets a `ClientInfo`."""
+        """Bind each described node to the client id it claims: (new client ids, node id -> why refused). With
+        `node_ids` (the operator's key -> id table) a claim is refused first when the node's SuperNode key is not
+        in it or is another id's; then (for the claims left) while another online node holds the id, when several
+        new nodes claim it at once, with `bind_node_keys` (superseded by `node_ids`) when the id was registered
+        from another SuperNode key, and when a returning client's K_c differs from the one it registered with.
+        A new client gets a `ClientInfo`."""
         if not described:
             return [], {}
         keys = {int(n.node_id): R.key_fingerprint(bytes(n.public_key)) for n in grid.get_nodes()
                 if int(n.node_id) in described}
         claims: dict[int, list[int]] = {}
-        for node in sorted(described):
-            claims.setdefault(described[node].client_id, []).append(node)
-        fresh: list[int] = []
         refused: dict[int, str] = {}
+        for node in sorted(described):
+            cid = described[node].client_id
+            problem = None if self.node_ids is None else key_claim_problem(self.node_ids, keys.get(node, ""), cid)
+            if problem is None:
+                claims.setdefault(cid, []).append(node)
+            else:
+                refused[node] = problem
+        fresh: list[int] = []
         for cid, nodes in sorted(claims.items()):
             if len(nodes) > 1:
                 for node in nodes:
@@ -266,7 +290,7 @@ class FLTPStrategy(FedAvg):
                 fresh.append(cid)
             elif old.node_id in online:
                 refused[node] = f"claims client id {cid}, held by online node {old.node_id}"
-            elif self.bind_node_keys and old.public_key and key != old.public_key:
+            elif self.bind_node_keys and self.node_ids is None and old.public_key and key != old.public_key:
                 refused[node] = (f"claims client id {cid}, bound to another SuperNode key "
                                  f"(sha256 {old.public_key[:16]}…, this node's {key[:16] or 'none'}…)")
             elif d.num_examples != old.num_examples:
