@@ -18,7 +18,7 @@ from fltp_flower.models.registry import model_family
 from fltp_flower.recording.mcap_log import RoundLog, read_log
 from fltp_flower.serverapp.run import build_selector
 from fltp_flower.strategies.fltp import FLTPStrategy
-from fltp_flower.strategies.reports import MAX_SPEED_MPS, partition_sizes
+from fltp_flower.strategies.reports import MAX_SPEED_MPS, key_fingerprint, partition_sizes
 
 pytestmark = pytest.mark.slow  # synthetic:tiny data once, then describe/complexity and a few 1-epoch trainings
 BASE = {"data": "synthetic:tiny", "val-size": 18, "batch-size": 16}
@@ -137,6 +137,33 @@ def test_with_bound_node_keys_only_the_registered_key_takes_an_id_back(tmp_path)
     r1 = _failures(read_log(tmp_path / "rounds.mcap"), "describe", 1)
     assert "claims client id 0, bound to another SuperNode key" in r1[10]
     assert strategy.clients[0].node_id == 12
+
+
+def test_with_node_ids_only_the_node_whose_key_disagrees_is_refused(tmp_path) -> None:
+    run_config = {**BASE, "strategy": "fltp", "f1": 1.0}
+    nodes = {**_nodes(3, {2: {"fault": "claim-id=1", "fault-phase": "describe"}}),  # node 2 claims client 1's id
+             4: {"partition-id": 0, "num-partitions": 3},  # client 0's id from an unlisted key, 0 online
+             10: {"partition-id": 0, "num-partitions": 3}}  # client 0 moved: its key on a new node
+    keys = {0: b"key-0", 1: b"key-1", 2: b"key-2", 4: b"key-4", 10: b"key-0"}
+    grid = InProcessGrid(app, nodes, run_config, public_keys=keys)
+    grid.offline = {10}
+    node_ids = {key_fingerprint(b"key-0"): 0, key_fingerprint(b"key-1"): 1, key_fingerprint(b"key-2"): 2}
+    with RoundLog(tmp_path / "rounds.mcap") as log:
+        strategy = _strategy(run_config, 3, log, node_ids=node_ids)
+        assert strategy.register(grid, 0) == [0, 1]  # the honest client 1 is not refused with the liar
+        grid.offline = {0, 4}
+        assert strategy.register(grid, 1) == [0, 1]
+        # the same federation without node-ids: one lying node takes the honest one out with it
+        grid.offline = {10}
+        assert _strategy(run_config, 3).register(grid, 0) == []
+    rec = read_log(tmp_path / "rounds.mcap")
+    r0 = {f["id"]: f for m in rec["/fl/round/failures"] if m["round"] == 0 for f in m["failures"]}
+    assert set(r0) == {2, 4}
+    assert "claims client id 1, but its SuperNode key" in r0[2]["reason"]
+    assert "is client 2's in the node-ids file" in r0[2]["reason"] and r0[2]["claimed_id"] == 1
+    assert "is not in the node-ids file" in r0[4]["reason"] and r0[4]["claimed_id"] == 0
+    assert set(_failures(rec, "describe", 1)) == {2}  # the liar again; node 10 holds client 0's key: moved
+    assert strategy.clients[0].node_id == 10 and strategy.clients[1].node_id == 1
 
 
 # ------------------------------------------------------------------ values query and training
