@@ -57,6 +57,7 @@ class RunConfig:
     dp_noise_multiplier: float = 0.0  # DP Gaussian noise: stdv = multiplier x clip norm / k1 on the mean
     dp_delta: float = 1e-5  # DP: the delta at which the accountant reports epsilon
     dp_max_epsilon: float = 0.0  # DP: stop before a round would take epsilon past this; 0 = no limit
+    dp_secret_noise: bool = False  # DP: noise from the OS's entropy, not the run seed (deployment; not reproducible)
     mixture: str = ""  # training mixture "p_H,p_M,p_E" of the clients' data (paper Panel A); "" = all of it
     mixture_size: int = 0  # scenes the mixture draws; 0 = the largest its shares allow
     loss_sample: int = 0  # selection values over a fixed, seeded sample of this many of a client's scenes; 0 = all

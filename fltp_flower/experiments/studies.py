@@ -190,6 +190,24 @@ def _decisive(size: str) -> list[tuple[str, dict[str, Any]]]:
             ("fltp-dr", {"strategy": "fltp-dr", "nu": 2})]
 
 
+def _composition(size: str) -> list[tuple[str, dict[str, Any]]]:
+    """FLTP-DR (nu = 1 of k1 = 3) over Flower's aggregators, DP and a poisoning vehicle (issue 27). Parameters
+    fixed a priori, not tuned: FedProx mu = 0.01 and FedAdam eta = 0.01, tau = 1e-3 (the middle of their papers'
+    grids); a trimmed mean that drops 1 of 3 at each end (the median); DP clip norm 1 with noise multipliers
+    0.01 and 0.1; client 0 returns its update sign-flipped in every round it is selected."""
+    dr = {"strategy": "fltp-dr", "nu": 1}
+    trimmed = {"aggregator": "fedtrimmedavg", "aggregator-args": "beta=0.34"}
+    poison = {"attack": "sign-flip", "attack-clients": "0", "attack-scale": 1.0}
+    return [("fedavg", dr),
+            ("fedprox", {**dr, "aggregator": "fedprox", "aggregator-args": "proximal_mu=0.01"}),
+            ("fedadam", {**dr, "aggregator": "fedadam", "aggregator-args": "eta=0.01,tau=0.001"}),
+            ("trimmed-mean", {**dr, **trimmed}),
+            ("dp-z0.01", {**dr, "dp": "server-fixed", "dp-clip-norm": 1.0, "dp-noise-multiplier": 0.01}),
+            ("dp-z0.1", {**dr, "dp": "server-fixed", "dp-clip-norm": 1.0, "dp-noise-multiplier": 0.1}),
+            ("poisoned-fedavg", {**dr, **poison}),
+            ("poisoned-trimmed-mean", {**dr, **trimmed, **poison})]
+
+
 def _smoke(size: str) -> list[tuple[str, dict[str, Any]]]:
     return [("random", {"strategy": "fltp"}), ("fltp-dr", {"strategy": "fltp-dr", "nu": 1}),
             ("centralized", {"kind": "central", "epochs": 1})]
@@ -223,6 +241,10 @@ STUDIES: dict[str, Study] = {s.name: s for s in (
     Study("decisive", "Random, High Loss and FLTP-DR at alpha = 0.1 in a federation of 50 vehicles where the "
           "rules train different vehicles (issue 26; settings provisional until the pilot)", _decisive, "random",
           sizes=("fleet",), seeds={"fleet": PILOT_SEEDS}, contender="fltp-dr"),
+    Study("composition", "FLTP-DR with Flower's FedAvg, FedProx, FedAdam, a trimmed mean, DP at two noise levels, "
+          "and a sign-flipping vehicle under FedAvg and the trimmed mean (issue 27)", _composition, "fedavg",
+          sizes=("small",), seeds={"small": (1, 2)},
+          pairs=(("poisoned-trimmed-mean", "trimmed-mean"), ("poisoned-trimmed-mean", "poisoned-fedavg"))),
     Study("smoke", "two federated cells of two rounds and a one-epoch centralized cell on synthetic:tiny (the "
           "CI end-to-end test)", _smoke, "random",
           sizes=("smoke",), seeds={"smoke": (0,)}),

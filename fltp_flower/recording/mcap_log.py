@@ -51,7 +51,8 @@ SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
         "fltp.Aggregation",
         _obj({"weighting": {"type": "string"}, "aggregator": {"type": "string"}, "params": {"type": "object"},
               "dp": {"type": "string"}, "clip_norm": _NUM, "noise_multiplier": _NUM, "num_sampled_clients": _INT,
-              "noise_stdv": _NUM, "accountant": {"type": "object"}}, ["weighting", "aggregator", "params", "dp"]),
+              "noise_stdv": _NUM, "accountant": {"type": "object"},
+              "noise_source": {"type": "string"}}, ["weighting", "aggregator", "params", "dp"]),
     ),
     "/fl/round/privacy": (
         "fltp.Privacy",

@@ -211,10 +211,11 @@ def configure(strategy: Strategy, server_round: int, arrays: Mapping[str, np.nda
 
 
 def aggregate(strategy: Strategy, server_round: int, updates: Sequence[Mapping[str, np.ndarray]],
-              weights: Sequence[float], seed: int) -> dict[str, np.ndarray] | None:
+              weights: Sequence[float], seed: int | None) -> dict[str, np.ndarray] | None:
     """The aggregator's `aggregate_train` over validated `updates` (float arrays by name) with their `weights`
     (K_c, K_c / π_c, or 1 under DP). Flower's DP noise is drawn from NumPy's global generator: it is seeded
-    here with `seed` (a function of the run seed and the round) and restored after, so a run is reproducible.
+    here with `seed` (a function of the run seed and the round: a reproducible run, but whoever knows the seed
+    can remove the noise) or, with None, from the OS's entropy (secret noise), and restored after.
     None when the aggregator produced nothing."""
     agg = inner(strategy)
     replies = []
@@ -223,7 +224,7 @@ def aggregate(strategy: Strategy, server_round: int, updates: Sequence[Mapping[s
                               "metrics": MetricRecord({agg.weighted_by_key: float(weight)})})
         replies.append(Message(content, dst_node_id=0, message_type=MessageType.TRAIN))
     saved = np.random.get_state()
-    np.random.seed(seed % 2**32)
+    np.random.seed(None if seed is None else seed % 2**32)
     try:
         arrays, _ = strategy.aggregate_train(server_round, replies)
     finally:

@@ -74,6 +74,7 @@ class FLTPStrategy(FedAvg):
         pack_arrays: bool = True,
         max_in_flight: int = 0,
         aggregator: Strategy | None = None,
+        dp_secret_noise: bool = False,
     ) -> None:
         """`partition_sizes` (client id -> scenes of its manifest partition) when the server knows the
         federation is that manifest: describe then refuses other ids and a K_c above the size.
@@ -89,7 +90,9 @@ class FLTPStrategy(FedAvg):
         `max_in_flight`: messages of a phase pushed and not yet answered at a time (`in_flight_limit`).
         `aggregator`: a Message-API Flower strategy (FedProx, FedAdam, FedTrimmedAvg, Krum, a DP wrapper, ...)
         whose `configure_train` / `aggregate_train` combine the selected clients' validated updates
-        (`aggregators`); None = the built-in streaming sample-weighted FedAvg."""
+        (`aggregators`); None = the built-in streaming sample-weighted FedAvg.
+        `dp_secret_noise`: draw a DP wrapper's noise from the OS's entropy instead of the run seed (a
+        deployment's choice: seeded noise is reproducible, and removable by whoever knows the seed)."""
         if aggregation not in AGGREGATIONS:
             raise ValueError(f"aggregation must be one of {AGGREGATIONS}, got {aggregation!r}")
         if aggregator is not None:
@@ -118,6 +121,7 @@ class FLTPStrategy(FedAvg):
         self.node_ids = None if node_ids is None else dict(node_ids)
         self.aggregation = aggregation
         self.aggregator = aggregator
+        self.dp_secret_noise = dp_secret_noise
         self.clients: dict[int, ClientInfo] = {}
         self.norm: NormConstants | None = None
         self.start_round = 1  # > 1 when resuming
@@ -432,7 +436,8 @@ class FLTPStrategy(FedAvg):
             new = running.result()
         elif results and agg is not None:
             ids = sorted(kept)
-            seed = int(np.random.SeedSequence([self.seed, server_round, 0xA66]).generate_state(1)[0])
+            seed = None if self.dp_secret_noise else \
+                int(np.random.SeedSequence([self.seed, server_round, 0xA66]).generate_state(1)[0])
             got = A.aggregate(agg, server_round, [kept[c] for c in ids], [weights[c] for c in ids], seed)
             if got is not None:
                 new = {k: (got[k].astype(ref.dtype) if k in got else np.array(ref, copy=True))
@@ -457,9 +462,11 @@ class FLTPStrategy(FedAvg):
         result = Result()
         arrays = initial_arrays
         if self.start_round == 1:
-            self._record("/fl/aggregation", {"weighting": self.aggregation, **(
-                A.describe(self.aggregator) if self.aggregator is not None else
-                {"aggregator": "FedAvg (built-in, streaming)", "params": {}, "dp": "none"})})
+            described = (A.describe(self.aggregator) if self.aggregator is not None else
+                         {"aggregator": "FedAvg (built-in, streaming)", "params": {}, "dp": "none"})
+            if described["dp"] != "none":
+                described["noise_source"] = "secret" if self.dp_secret_noise else "run seed"
+            self._record("/fl/aggregation", {"weighting": self.aggregation, **described})
         self.register(grid, 0)
         if round_end is not None and self.start_round == 1:
             round_end(0, arrays, self)

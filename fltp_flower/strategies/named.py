@@ -166,6 +166,7 @@ class SelectionStrategy(FLTPStrategy):
                 cfg.aggregator, parse_args(cfg.aggregator_args), dp=cfg.dp, clip_norm=cfg.dp_clip_norm,
                 noise_multiplier=cfg.dp_noise_multiplier, num_selected=num_selected(cfg.f1, num_clients),
                 num_clients=num_clients, delta=cfg.dp_delta, max_epsilon=cfg.dp_max_epsilon)
+        kwargs.setdefault("dp_secret_noise", cfg.dp_secret_noise)
         return cls(num_clients=num_clients, seed=cfg.seed, **cls.config_kwargs(cfg), **kwargs)
 
     def _record(self, topic: str, message: dict[str, Any]) -> None:

@@ -23,7 +23,7 @@ from fltp_flower.serverapp.app import main as fltp_main
 
 pytestmark = pytest.mark.slow
 SERVER = {**tiny_client_app.CLIENT_CONFIG, "strategy": "fltp-dr", "f1": 0.75, "nu": 1, "num-server-rounds": 1,
-          "val-size": 8, "record-scenes": 0}
+          "record-scenes": 0}
 CLIP = 0.05  # client-side DP clipping norm, far below the unclipped update's norm
 CONFIGS: dict[str, dict[str, object]] = {
     "builtin": {},
@@ -61,11 +61,13 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
             run_config = {**SERVER, **extra, "output-dir": str(root / name)}
             fltp_main(grid, Context(run_id=context.run_id, node_id=context.node_id, node_config={},
                                     state=RecordDict(), run_config=run_config))
+            print(f"[test] {name} done", flush=True)
 
     with pytest.MonkeyPatch.context() as mp:
         for key, value in {**QUIET_FLOWER_ENV, "OMP_NUM_THREADS": "1"}.items():
             mp.setenv(key, value)
         mp.setenv("PYTHONPATH", os.environ.get("PYTHONPATH", ""))  # Ray's backend rewrites it; restored after
+        mp.setenv("FLTP_DATA_HOME", str(root / "data"))  # the tiny city, generated here (server and clients)
         run_simulation(server_app=server, client_app=tiny_client_app.app, num_supernodes=4,
                        backend_config={"client_resources": {"num_cpus": 1, "num_gpus": 0.0},
                                        "init_args": {"num_cpus": 2}})
@@ -120,9 +122,10 @@ def test_the_aggregates_relate_as_their_maths_says(runs: dict[str, Path]) -> Non
     assert step["fedprox"] < step["builtin"]
     # a trimmed mean that drops one of three on each side is the median
     np.testing.assert_allclose(final["fedtrimmedavg"], final["fedmedian"], rtol=0, atol=1e-6)
-    # Bulyan without malicious nodes averages all three, as MultiKrum keeping all three does
-    np.testing.assert_allclose(final["bulyan"], final["multikrum"], rtol=0, atol=1e-6)
-    for name in ("fedadam", "fedyogi", "fedadagrad", "fedmedian", "krum", "multikrum", "dp-server"):
+    # MultiKrum keeping all three takes their sample-weighted mean; FedAvgM without momentum is FedAvg in round 1
+    np.testing.assert_allclose(final["multikrum"], final["builtin"], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(final["fedavgm"], final["builtin"], rtol=0, atol=1e-6)
+    for name in ("fedadam", "fedyogi", "fedadagrad", "fedmedian", "krum", "bulyan", "dp-server"):
         assert not np.allclose(final[name], final["builtin"], rtol=0, atol=1e-6), name  # a different rule
     # client-side clipping: every update clipped to CLIP on the vehicle, so their mean moves at most CLIP
     assert step["builtin"] > 2 * CLIP and step["dp-client"] <= CLIP * (1 + 1e-4)

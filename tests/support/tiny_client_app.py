@@ -11,12 +11,15 @@ from flwr.clientapp.typing import ClientAppCallable
 from fltp_flower.clientapp import app as real
 
 CLIENT_CONFIG = {"data": "synthetic:tiny", "model": "hivt-64", "batch-size": 16, "local-epochs": 1, "lr": 0.003,
+                 "val-size": 8,
                  "seed": 7}
 
 
 def _tiny_city(msg: Message, context: Context, call_next: ClientAppCallable) -> Message:
-    context.run_config.update(CLIENT_CONFIG)
-    return call_next(msg, context)
+    """The handler sees the tiny city's run config (Flower refuses a changed `context.run_config`: a copy)."""
+    tiny = Context(run_id=context.run_id, node_id=context.node_id, node_config=context.node_config,
+                   state=context.state, run_config={**context.run_config, **CLIENT_CONFIG})
+    return call_next(msg, tiny)
 
 
 app = ClientApp(mods=[_tiny_city])
