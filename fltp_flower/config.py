@@ -53,6 +53,10 @@ class RunConfig:
     mixture: str = ""  # training mixture "p_H,p_M,p_E" of the clients' data (paper Panel A); "" = all of it
     mixture_size: int = 0  # scenes the mixture draws; 0 = the largest its shares allow
     loss_sample: int = 0  # selection values over a fixed, seeded sample of this many of a client's scenes; 0 = all
+    # privacy of what selection reveals (fltp_flower/report_privacy.py, docs/threat-model.md §5)
+    norm: str = "federated"  # "federated" (clients report raw feature min/max) | "public" (fixed public bounds)
+    report_epsilon: str = ""  # ε of each loss / κ̄_c report (client-side Laplace noise); "" or 0 = no noise
+    loss_clip: float = 10.0  # with report-epsilon: a reported loss is clipped to [0, loss-clip] (the sensitivity)
 
     def mixture_tuple(self) -> tuple[float, float, float] | None:
         """`mixture` as (p_H, p_M, p_E), None when empty; ValueError naming the key when malformed."""

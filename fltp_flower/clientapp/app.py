@@ -1,7 +1,9 @@
 """fltp-flower ClientApp: a vehicle that trains the forecaster on its own scenes and answers selection queries.
 
-Handlers: `train`, `evaluate`, `query.describe` (raw complexity-feature min/max), `query.complexity` (κ̄_c under
-the global constants), `query.values` (NLL / AU / loss under the sent weights). Only weights and scalars leave.
+Handlers: `train`, `evaluate`, `query.describe` (raw complexity-feature min/max; none under `norm = "public"`),
+`query.complexity` (κ̄_c under the global constants), `query.values` (NLL / AU / loss under the sent weights).
+Only weights and scalars leave. With `report-epsilon` the loss and κ̄_c reports carry Laplace noise drawn here
+(fltp_flower/report_privacy.py).
 """
 
 from __future__ import annotations
@@ -18,6 +20,15 @@ from fltp_flower.clientapp.faults import injectable
 from fltp_flower.config import RunConfig
 from fltp_flower.data.complexity import NormConstants, complexity
 from fltp_flower.flower_processes import quiet_flower_logs, ray_future_accelerator_default
+from fltp_flower.report_privacy import (
+    noise_seed,
+    noisy_kappa,
+    noisy_loss,
+    norm_mode,
+    public_features,
+    query_bytes,
+    report_noise,
+)
 from fltp_flower.training import TrainConfig, default_device, evaluate, selection_values, train_local
 
 ray_future_accelerator_default()  # before Flower's ray.init in this (driver) process: no Ray FutureWarning
@@ -61,22 +72,33 @@ def query_sample(num_scenes: int, size: int, seed: int, client_id: int) -> np.nd
 @app.query("describe")
 @injectable("describe")  # test-only fault injection (no-op without a `fault` node-config key)
 def describe(msg: Message, context: Context) -> Message:
-    """Client id, K_c and the per-feature min/max of the raw complexity features (no scene-level values)."""
-    _, data = _setup(context)
-    return _reply(msg, {P.CLIENT_ID: data.client_id, P.NUM_EXAMPLES: len(data.samples),
-                        P.FEATURE_MIN: [float(x) for x in data.features.min(axis=0)],
-                        P.FEATURE_MAX: [float(x) for x in data.features.max(axis=0)]},
-                  config=ConfigRecord({P.CITY: data.city}))
+    """Client id, K_c and, under `norm = "federated"`, the per-feature min/max of the raw complexity features
+    (no scene-level values; under "public" the server uses public bounds and no min/max leaves)."""
+    cfg, data = _setup(context)
+    metrics: dict[str, int | float | list[float]] = {P.CLIENT_ID: data.client_id, P.NUM_EXAMPLES: len(data.samples)}
+    if norm_mode(cfg.norm) == "federated":
+        metrics[P.FEATURE_MIN] = [float(x) for x in data.features.min(axis=0)]
+        metrics[P.FEATURE_MAX] = [float(x) for x in data.features.max(axis=0)]
+    return _reply(msg, metrics, config=ConfigRecord({P.CITY: data.city}))
 
 
 @app.query("complexity")
 @injectable("complexity")  # test-only fault injection (no-op without a `fault` node-config key)
 def mean_complexity(msg: Message, context: Context) -> Message:
-    """κ̄_c: the mean scene complexity under the server's global normalisation constants (SPEC §5)."""
-    _, data = _setup(context)
+    """κ̄_c: the mean scene complexity under the server's global normalisation constants (SPEC §5); under
+    `norm = "public"` of the features clipped to the public bounds; with `report-epsilon`, clipped to [0, s]
+    and noised."""
+    run, data = _setup(context)
     cfg = msg.content["config"]
     consts = NormConstants(np.array(cfg[P.FEATURE_MIN]), np.array(cfg[P.FEATURE_MAX]), int(cfg[P.SCALE]))
-    return _reply(msg, {P.CLIENT_ID: data.client_id, P.KAPPA_MEAN: float(complexity(data.features, consts).mean())})
+    features = public_features(data.features) if norm_mode(run.norm) == "public" else data.features
+    kappa = float(complexity(features, consts).mean())
+    noise = report_noise(run.report_epsilon, run.loss_clip)
+    if noise is not None:
+        asked = query_bytes([(k, np.asarray(cfg[k], np.float64).tobytes()) for k in (P.FEATURE_MIN, P.FEATURE_MAX,
+                                                                                      P.SCALE)])
+        kappa = noisy_kappa(kappa, noise, noise_seed(dict(context.node_config), run.seed), data.client_id, asked)
+    return _reply(msg, {P.CLIENT_ID: data.client_id, P.KAPPA_MEAN: kappa})
 
 
 @app.query("values")
@@ -91,6 +113,11 @@ def values(msg: Message, context: Context) -> Message:
     unknown = set(keys) - set(got)
     if unknown:
         raise ValueError(f"unknown selection value(s) {sorted(unknown)}; known: {sorted(got)}")
+    noise = report_noise(cfg.report_epsilon, cfg.loss_clip)
+    if noise is not None and "loss" in keys:  # only the loss is noised (docs/threat-model.md §5)
+        asked = query_bytes((k, a.data) for k, a in msg.content["arrays"].items())
+        got["loss"] = noisy_loss(got["loss"], noise, noise_seed(dict(context.node_config), cfg.seed), data.client_id,
+                                 int(msg.content["config"][P.SERVER_ROUND]), asked)
     return _reply(msg, {P.CLIENT_ID: data.client_id, P.NUM_EXAMPLES: len(data.samples),
                         **{k: float(got[k]) for k in keys}})
 

@@ -8,6 +8,7 @@ Topics (schemas in `SCHEMAS`, documented in docs/mcap-schema.md):
   /fl/round/train       per-client loss, examples, duration
   /fl/round/eval        server-side validation metrics, overall and per stratum
   /fl/round/failures    clients that errored, timed out or sent a rejected update
+  /fl/round/privacy     with report-epsilon: the ε each client has spent on its noisy reports (round 0 and every round)
 
 `RoundLog.flush()` after every round ends the open chunk and fsyncs, so a killed run keeps every finished round;
 `read_log()` reads a finished file and recovers a torn one.
@@ -76,6 +77,14 @@ SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
         "fltp.Timing",
         _obj({"round": _INT, "query_s": _NUM, "select_s": _NUM, "train_s": _NUM, "aggregate_s": _NUM,
               "eval_s": _NUM, "checkpoint_s": _NUM, "log_s": _NUM}, ["round"]),
+    ),
+    "/fl/round/privacy": (
+        "fltp.Privacy",
+        _obj({"round": _INT, "norm": {"type": "string"}, "epsilon": _NUM, "loss_clip": _NUM,
+              "loss_range": {"type": "array", "items": _NUM}, "kappa_range": {"type": "array", "items": _NUM},
+              "loss_reports_now": _IDS, "clients": {"type": "array", "items": _obj(
+                  {"id": _INT, "kappa_reports": _INT, "loss_reports": _INT, "epsilon": _NUM})},
+              "epsilon_total": _NUM}),
     ),
     "/fl/round/failures": (
         "fltp.Failures",

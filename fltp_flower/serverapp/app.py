@@ -28,6 +28,7 @@ from fltp_flower.data.partition import PartitionError
 from fltp_flower.pretrained import load_init
 from fltp_flower.recording.mcap_log import RoundLog, copy_rounds, read_log
 from fltp_flower.recording.rerun_log import open_run_recorder
+from fltp_flower.report_privacy import norm_mode, report_noise
 from fltp_flower.serverapp.run import RunState, evaluation_set, load_checkpoint, save_round
 from fltp_flower.serverapp.summary import run_summary
 from fltp_flower.strategies.fltp import TooFewClientsError
@@ -105,9 +106,10 @@ def main(grid: Grid, context: Context) -> None:
     """Run FLTP / FLTP-NLL / FLTP-AU / FLTP-DR (or a baseline) as the run config says."""
     run_config = dict(context.run_config)
     cfg = RunConfig.from_flower(run_config)
-    try:  # a malformed mixture or mixture-size, checked before anything is written or waited for
+    try:  # a malformed mixture, mixture-size, norm or report-epsilon, checked before anything is written
         cfg.mixture_tuple()
         cfg.mixture_scenes()
+        norm, noise = norm_mode(cfg.norm), report_noise(cfg.report_epsilon, cfg.loss_clip)
     except ValueError as exc:
         print(f"[fltp] cannot start: {exc}", flush=True)
         return
@@ -151,7 +153,7 @@ def main(grid: Grid, context: Context) -> None:
                 cfg, num_clients, round_log=round_log, query_timeout=cfg.round_timeout,
                 max_update_norm=cfg.max_update_norm, bind_node_keys=cfg.bind_node_keys,
                 partition_sizes=partition_sizes(state.manifest.clients) if cfg.manifest or simulated(grid) else None,
-                aggregation=cfg.aggregation, max_in_flight=cfg.max_in_flight)
+                aggregation=cfg.aggregation, max_in_flight=cfg.max_in_flight, norm=norm, report_noise=noise)
             if cfg.aggregation == "hajek" and not supports_inclusion(strategy.selector, num_clients):
                 raise ValueError(f"aggregation 'hajek' needs inclusion probabilities, which {cfg.strategy} with "
                                  f"a candidate pool smaller than C does not have (docs/experiments.md)")

@@ -18,6 +18,7 @@ from flwr.serverapp import Grid
 from flwr.serverapp.strategy import FedAvg, Result
 
 from fltp_flower import protocol as P
+from fltp_flower import report_privacy as RP
 from fltp_flower import wire
 from fltp_flower.data.complexity import NormConstants
 from fltp_flower.recording.mcap_log import RoundLog
@@ -70,6 +71,8 @@ class FLTPStrategy(FedAvg):
         poll_interval: float = 0.1,
         pack_arrays: bool = True,
         max_in_flight: int = 0,
+        norm: str = "federated",
+        report_noise: RP.ReportNoise | None = None,
     ) -> None:
         """`partition_sizes` (client id -> scenes of its manifest partition) when the server knows the
         federation is that manifest: describe then refuses other ids and a K_c above the size.
@@ -80,7 +83,11 @@ class FLTPStrategy(FedAvg):
         `poll_interval`: seconds between pulls of replies (Flower's deployment grid waits 3 s).
         `pack_arrays`: send the weights as one Array per dtype (fltp_flower.wire: 3–4 message objects instead
         of one per tensor); False for a ClientApp that reads one Array per tensor. Replies may use either form.
-        `max_in_flight`: messages of a phase pushed and not yet answered at a time (`in_flight_limit`)."""
+        `max_in_flight`: messages of a phase pushed and not yet answered at a time (`in_flight_limit`).
+        `norm`: "federated" (constants combined from the clients' raw min/max) or "public" (`RP.PUBLIC_NORM`; no
+        client min/max is asked for or kept). `report_noise`: the clients noise their loss and κ̄_c reports
+        (report-epsilon): noisy values are accepted `RP.NOISE_TAIL` scales beyond their range and every report
+        is charged to the client on `/fl/round/privacy` (docs/threat-model.md §5)."""
         if aggregation not in AGGREGATIONS:
             raise ValueError(f"aggregation must be one of {AGGREGATIONS}, got {aggregation!r}")
         super().__init__(fraction_train=1.0, fraction_evaluate=1.0, min_available_nodes=1, min_train_nodes=1,
@@ -103,7 +110,10 @@ class FLTPStrategy(FedAvg):
         self.bind_node_keys = bind_node_keys
         self.aggregation = aggregation
         self.clients: dict[int, ClientInfo] = {}
-        self.norm: NormConstants | None = None
+        self.norm_mode = RP.norm_mode(norm)
+        self.norm: NormConstants | None = RP.PUBLIC_NORM if self.norm_mode == "public" else None
+        self.report_noise = report_noise
+        self.privacy = None if report_noise is None else RP.PrivacyLedger(report_noise)
         self.start_round = 1  # > 1 when resuming
         self.last_rules: dict[int, str] = {}  # the latest round's selection: client id -> rule
         self.timing: dict[str, float] = {}  # the latest round's phases in seconds (query_s, select_s, train_s, ...)
@@ -202,7 +212,8 @@ class FLTPStrategy(FedAvg):
         for pid, rec in ok.items():
             try:
                 described[placeholder[pid]] = R.describe_reply(
-                    rec.metric_records.get("metrics") or {}, rec.config_records.get("config"), self.partition_sizes)
+                    rec.metric_records.get("metrics") or {}, rec.config_records.get("config"), self.partition_sizes,
+                    public=self.norm if self.norm_mode == "public" else None)
             except R.ReportError as exc:
                 failed[pid] = str(exc)
         # not yet known by client id: these failures are recorded under the Flower node id
@@ -221,11 +232,15 @@ class FLTPStrategy(FedAvg):
                             P.SCALE: self.norm.s})
         ok, failed = self._ask(grid, {c: self.clients[c].node_id for c in fresh}, P.COMPLEXITY,
                                RecordDict({"config": cfg}), timeout=self.query_timeout)
+        tail = 0.0
+        if self.privacy is not None:
+            self.privacy.charge("kappa", fresh)
+            tail = self.privacy.noise.tail(*RP.KAPPA_RANGE)
         for cid, rec in ok.items():
             info = self.clients[cid]
             try:
                 info.kappa_mean = R.kappa_mean(R.metric(rec["metrics"], P.KAPPA_MEAN), self.norm,
-                                               info.feature_min, info.feature_max)
+                                               info.feature_min, info.feature_max, noise_tail=tail)
             except R.ReportError as exc:
                 failed[cid] = str(exc)
         self._record_failures(server_round, "complexity", failed)
@@ -299,15 +314,20 @@ class FLTPStrategy(FedAvg):
             start = time.perf_counter()
             ok, failed = self._ask(grid, nodes, P.VALUES, content, self.query_timeout)
             self.timing["query_s"] = time.perf_counter() - start
+            bounds = None
+            if self.privacy is not None and LOSS in query.keys:
+                self.privacy.charge("loss", query.clients)
+                bounds = {LOSS: self.privacy.noise.accepted(*self.privacy.noise.loss_range)}
             for cid, rec in sorted(ok.items()):
                 try:
-                    got = R.values_reply(rec["metrics"], query.keys, self.clients[cid].num_examples)
+                    got = R.values_reply(rec["metrics"], query.keys, self.clients[cid].num_examples, bounds)
                 except R.ReportError as exc:
                     failed[cid] = str(exc)
                     continue
                 for key, value in got.items():
                     values.setdefault(key, {})[cid] = value
             self._record_failures(server_round, "query", failed)
+        self._record_privacy(server_round, query.clients if query is not None and LOSS in query.keys else ())
         start = time.perf_counter()
         selection = self.selector.select(available, values, server_round, self.rng)
         pi, how = None, ""
@@ -317,6 +337,11 @@ class FLTPStrategy(FedAvg):
         self._record_decision(server_round, available, query.clients if query else (), values, selection, pi, how)
         self.timing["select_s"] = time.perf_counter() - start
         return self._train(grid, server_round, arrays, list(selection.clients), pi)
+
+    def _record_privacy(self, server_round: int, loss_now: Iterable[int] = ()) -> None:
+        """The ε each client has spent so far on `/fl/round/privacy` (only with report noise)."""
+        if self.privacy is not None:
+            self._record("/fl/round/privacy", self.privacy.record(server_round, self.norm_mode, loss_now))
 
     def _record_decision(self, server_round: int, available: list[int], queried: Iterable[int],
                          values: Mapping[str, Mapping[int, float]], selection: Any,
@@ -394,6 +419,8 @@ class FLTPStrategy(FedAvg):
         result = Result()
         arrays = initial_arrays
         self.register(grid, 0)
+        if self.start_round == 1:
+            self._record_privacy(0)
         if round_end is not None and self.start_round == 1:
             round_end(0, arrays, self)
         for server_round in range(self.start_round, num_rounds + 1):
@@ -409,13 +436,16 @@ class FLTPStrategy(FedAvg):
     def state_dict(self) -> dict[str, Any]:
         return {"rng": self.rng.bit_generator.state, "selector": self.selector.state_dict(),
                 "clients": {c: asdict(i) for c, i in self.clients.items()},
-                "norm": None if self.norm is None else self.norm.to_dict()}
+                "norm": None if self.norm is None else self.norm.to_dict(),
+                "privacy": None if self.privacy is None else self.privacy.state_dict()}
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         self.rng.bit_generator.state = state["rng"]
         self.selector.load_state_dict(state["selector"])
         self.clients = {int(c): ClientInfo(**i) for c, i in state["clients"].items()}
         self.norm = None if state["norm"] is None else NormConstants.from_dict(state["norm"])
+        if self.privacy is not None:
+            self.privacy.load_state_dict(state.get("privacy") or {})
 
 
 def _check_train_reply(

@@ -143,9 +143,11 @@ def city(value: Any) -> str:
 
 
 def describe_reply(metrics: Mapping[str, Any], config: Mapping[str, Any] | None,
-                   partition_sizes: Mapping[int, int] | None = None) -> Description:
+                   partition_sizes: Mapping[int, int] | None = None,
+                   public: NormConstants | None = None) -> Description:
     """Check a describe reply; with `partition_sizes` (the manifest is the federation's) the id must be one of
-    its partitions and K_c at most that partition's size."""
+    its partitions and K_c at most that partition's size. With `public` (norm = "public") the reply's feature
+    min/max are neither needed nor kept: the description holds the public bounds."""
     cid = client_id(metric(metrics, P.CLIENT_ID))
     size = None
     if partition_sizes is not None:
@@ -154,7 +156,10 @@ def describe_reply(metrics: Mapping[str, Any], config: Mapping[str, Any] | None,
                               f"({len(partition_sizes)} clients)")
         size = int(partition_sizes[cid])
     k = num_examples(metric(metrics, P.NUM_EXAMPLES), partition_size=size)
-    fmin, fmax = feature_range(metric(metrics, P.FEATURE_MIN), metric(metrics, P.FEATURE_MAX))
+    if public is None:
+        fmin, fmax = feature_range(metric(metrics, P.FEATURE_MIN), metric(metrics, P.FEATURE_MAX))
+    else:
+        fmin, fmax = public.fmin.tolist(), public.fmax.tolist()
     place = city(config.get(P.CITY, "")) if config is not None else ""
     return Description(cid, k, fmin, fmax, place)
 
@@ -171,11 +176,12 @@ def kappa_interval(norm: NormConstants, fmin: Sequence[float], fmax: Sequence[fl
     return float(lo), float(hi)
 
 
-def kappa_mean(value: Any, norm: NormConstants, fmin: Sequence[float], fmax: Sequence[float]) -> float:
+def kappa_mean(value: Any, norm: NormConstants, fmin: Sequence[float], fmax: Sequence[float],
+               noise_tail: float = 0.0) -> float:
     """κ̄_c: finite and within `kappa_interval` (itself within [0, s] unless the client's range leaves the
-    constants)."""
+    constants), widened by `noise_tail` either side for a noisy report (report-epsilon)."""
     lo, hi = kappa_interval(norm, fmin, fmax)
-    slack = KAPPA_TOLERANCE * max(1.0, float(norm.s))
+    slack = KAPPA_TOLERANCE * max(1.0, float(norm.s)) + noise_tail
     x = _scalar(P.KAPPA_MEAN, value)
     if not math.isfinite(x):
         raise ReportError(f"non-finite {P.KAPPA_MEAN} {x}")
@@ -185,19 +191,23 @@ def kappa_mean(value: Any, norm: NormConstants, fmin: Sequence[float], fmax: Seq
     return x
 
 
-def selection_value(key: str, value: Any, expected_examples: int | None = None) -> float:
-    """One queried value: `VALUE_BOUNDS[key]` for the known keys, K_c for num-examples, finite otherwise."""
+def selection_value(key: str, value: Any, expected_examples: int | None = None,
+                    bounds: Mapping[str, tuple[float, float]] | None = None) -> float:
+    """One queried value: `bounds[key]` when given (a noisy report's interval), else `VALUE_BOUNDS[key]` for the
+    known keys, K_c for num-examples, finite otherwise."""
     if key == NUM_EXAMPLES:
         return float(num_examples(value, expected_examples))
-    low, high = VALUE_BOUNDS.get(key, (-math.inf, math.inf))
+    low, high = (bounds or {}).get(key) or VALUE_BOUNDS.get(key, (-math.inf, math.inf))
     return bounded(key, value, low, high)
 
 
-def values_reply(metrics: Mapping[str, Any], keys: Sequence[str], expected_examples: int | None) -> dict[str, float]:
-    """The asked `keys` of a values reply, each checked; a num-examples the reply carries must be K_c."""
+def values_reply(metrics: Mapping[str, Any], keys: Sequence[str], expected_examples: int | None,
+                 bounds: Mapping[str, tuple[float, float]] | None = None) -> dict[str, float]:
+    """The asked `keys` of a values reply, each checked (`bounds` replace `VALUE_BOUNDS` per key); a num-examples
+    the reply carries must be K_c."""
     if P.NUM_EXAMPLES in metrics:
         num_examples(metrics[P.NUM_EXAMPLES], expected_examples)
-    return {key: selection_value(key, metric(metrics, key), expected_examples) for key in keys}
+    return {key: selection_value(key, metric(metrics, key), expected_examples, bounds) for key in keys}
 
 
 def train_metrics(metrics: Mapping[str, Any], expected_examples: int | None) -> tuple[float, int, float]:
