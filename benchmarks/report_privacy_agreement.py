@@ -97,7 +97,7 @@ def main() -> None:
           f"public {min(kappa_public.values()):.2f}..{max(kappa_public.values()):.2f}; "
           f"{time.process_time() - start:.0f} CPU-s for the reports")
     rng = np.random.default_rng(cfg.seed)
-    uniform = [set(int(x) for x in rng.choice(args.clients, k1, replace=False)) for _ in range(2000)]
+    uniform = [{int(x) for x in rng.choice(args.clients, k1, replace=False)} for _ in range(2000)]
     settings: list[tuple[str, Values, RP.ReportNoise | None]] = [("public", public_values, None)]
     for eps in (float(e) for e in args.epsilons.split(",")):
         settings += [(f"eps={eps:g}", plain_values, RP.ReportNoise(eps, cfg.loss_clip)),
