@@ -18,6 +18,7 @@ from flwr.serverapp import Grid
 from flwr.serverapp.strategy import FedAvg, Result, Strategy
 
 from fltp_flower import protocol as P
+from fltp_flower import report_privacy as RP
 from fltp_flower import wire
 from fltp_flower.data.complexity import NormConstants
 from fltp_flower.recording.mcap_log import RoundLog
@@ -75,6 +76,8 @@ class FLTPStrategy(FedAvg):
         max_in_flight: int = 0,
         aggregator: Strategy | None = None,
         dp_secret_noise: bool = False,
+        norm: str = "federated",
+        report_noise: RP.ReportNoise | None = None,
     ) -> None:
         """`partition_sizes` (client id -> scenes of its manifest partition) when the server knows the
         federation is that manifest: describe then refuses other ids and a K_c above the size.
@@ -92,7 +95,11 @@ class FLTPStrategy(FedAvg):
         whose `configure_train` / `aggregate_train` combine the selected clients' validated updates
         (`aggregators`); None = the built-in streaming sample-weighted FedAvg.
         `dp_secret_noise`: draw a DP wrapper's noise from the OS's entropy instead of the run seed (a
-        deployment's choice: seeded noise is reproducible, and removable by whoever knows the seed)."""
+        deployment's choice: seeded noise is reproducible, and removable by whoever knows the seed).
+        `norm`: "federated" (constants combined from the clients' raw min/max) or "public" (`RP.PUBLIC_NORM`; no
+        client min/max is asked for or kept). `report_noise`: the clients noise their loss and κ̄_c reports
+        (report-epsilon): noisy values are accepted `RP.NOISE_TAIL` scales beyond their range and every report
+        is charged to the client on `/fl/round/report-privacy` (docs/threat-model.md §6)."""
         if aggregation not in AGGREGATIONS:
             raise ValueError(f"aggregation must be one of {AGGREGATIONS}, got {aggregation!r}")
         if aggregator is not None:
@@ -123,7 +130,10 @@ class FLTPStrategy(FedAvg):
         self.aggregator = aggregator
         self.dp_secret_noise = dp_secret_noise
         self.clients: dict[int, ClientInfo] = {}
-        self.norm: NormConstants | None = None
+        self.norm_mode = RP.norm_mode(norm)
+        self.norm: NormConstants | None = RP.PUBLIC_NORM if self.norm_mode == "public" else None
+        self.report_noise = report_noise
+        self.privacy = None if report_noise is None else RP.PrivacyLedger(report_noise)
         self.start_round = 1  # > 1 when resuming
         self.last_rules: dict[int, str] = {}  # the latest round's selection: client id -> rule
         self.timing: dict[str, float] = {}  # the latest round's phases in seconds (query_s, select_s, train_s, ...)
@@ -228,8 +238,9 @@ class FLTPStrategy(FedAvg):
         for pid, rec in ok.items():
             metrics = rec.metric_records.get("metrics") or {}
             try:
-                described[placeholder[pid]] = R.describe_reply(metrics, rec.config_records.get("config"),
-                                                               self.partition_sizes)
+                described[placeholder[pid]] = R.describe_reply(
+                    metrics, rec.config_records.get("config"), self.partition_sizes,
+                    public=self.norm if self.norm_mode == "public" else None)
                 claimed[placeholder[pid]] = described[placeholder[pid]].client_id
             except R.ReportError as exc:
                 failed[pid] = str(exc)
@@ -253,11 +264,15 @@ class FLTPStrategy(FedAvg):
                             P.SCALE: self.norm.s})
         ok, failed = self._ask(grid, {c: self.clients[c].node_id for c in fresh}, P.COMPLEXITY,
                                RecordDict({"config": cfg}), timeout=self.query_timeout)
+        tail = 0.0
+        if self.privacy is not None:
+            self.privacy.charge("kappa", fresh)
+            tail = self.privacy.noise.tail(*RP.KAPPA_RANGE)
         for cid, rec in ok.items():
             info = self.clients[cid]
             try:
                 info.kappa_mean = R.kappa_mean(R.metric(rec["metrics"], P.KAPPA_MEAN), self.norm,
-                                               info.feature_min, info.feature_max)
+                                               info.feature_min, info.feature_max, noise_tail=tail)
             except R.ReportError as exc:
                 failed[cid] = str(exc)
         self._record_failures(server_round, "complexity", failed)
@@ -338,15 +353,20 @@ class FLTPStrategy(FedAvg):
             start = time.perf_counter()
             ok, failed = self._ask(grid, nodes, P.VALUES, content, self.query_timeout)
             self.timing["query_s"] = time.perf_counter() - start
+            bounds = None
+            if self.privacy is not None and LOSS in query.keys:
+                self.privacy.charge("loss", query.clients)
+                bounds = {LOSS: self.privacy.noise.accepted(*self.privacy.noise.loss_range)}
             for cid, rec in sorted(ok.items()):
                 try:
-                    got = R.values_reply(rec["metrics"], query.keys, self.clients[cid].num_examples)
+                    got = R.values_reply(rec["metrics"], query.keys, self.clients[cid].num_examples, bounds)
                 except R.ReportError as exc:
                     failed[cid] = str(exc)
                     continue
                 for key, value in got.items():
                     values.setdefault(key, {})[cid] = value
             self._record_failures(server_round, "query", failed)
+        self._record_privacy(server_round, query.clients if query is not None and LOSS in query.keys else ())
         start = time.perf_counter()
         selection = self.selector.select(available, values, server_round, self.rng)
         pi, how = None, ""
@@ -356,6 +376,11 @@ class FLTPStrategy(FedAvg):
         self._record_decision(server_round, available, query.clients if query else (), values, selection, pi, how)
         self.timing["select_s"] = time.perf_counter() - start
         return self._train(grid, server_round, arrays, list(selection.clients), pi)
+
+    def _record_privacy(self, server_round: int, loss_now: Iterable[int] = ()) -> None:
+        """The ε each client has spent so far on `/fl/round/report-privacy` (only with report noise)."""
+        if self.privacy is not None:
+            self._record("/fl/round/report-privacy", self.privacy.record(server_round, self.norm_mode, loss_now))
 
     def _record_decision(self, server_round: int, available: list[int], queried: Iterable[int],
                          values: Mapping[str, Mapping[int, float]], selection: Any,
@@ -444,7 +469,7 @@ class FLTPStrategy(FedAvg):
                        for k, ref in reference.items()}
             spent = A.privacy_spent(agg)
             if spent is not None:
-                self._record("/fl/round/privacy", {"round": server_round, **spent})
+                self._record("/fl/round/update-privacy", {"round": server_round, **spent})
         self.timing["aggregate_s"] = time.perf_counter() - start  # the train record and the aggregate
         if new is None:
             log(WARNING, "round %d: no usable update; the global model is kept", server_round)
@@ -468,6 +493,8 @@ class FLTPStrategy(FedAvg):
                 described["noise_source"] = "secret" if self.dp_secret_noise else "run seed"
             self._record("/fl/aggregation", {"weighting": self.aggregation, **described})
         self.register(grid, 0)
+        if self.start_round == 1:
+            self._record_privacy(0)
         if round_end is not None and self.start_round == 1:
             round_end(0, arrays, self)
         for server_round in range(self.start_round, num_rounds + 1):
@@ -484,7 +511,8 @@ class FLTPStrategy(FedAvg):
         return {"rng": self.rng.bit_generator.state, "selector": self.selector.state_dict(),
                 "clients": {c: asdict(i) for c, i in self.clients.items()},
                 "norm": None if self.norm is None else self.norm.to_dict(),
-                "aggregator": A.state_dict(self.aggregator)}
+                "aggregator": A.state_dict(self.aggregator),
+                "privacy": None if self.privacy is None else self.privacy.state_dict()}
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         self.rng.bit_generator.state = state["rng"]
@@ -492,6 +520,8 @@ class FLTPStrategy(FedAvg):
         self.clients = {int(c): ClientInfo(**i) for c, i in state["clients"].items()}
         self.norm = None if state["norm"] is None else NormConstants.from_dict(state["norm"])
         A.load_state_dict(self.aggregator, state.get("aggregator", {}))
+        if self.privacy is not None:
+            self.privacy.load_state_dict(state.get("privacy") or {})
 
 
 def _check_train_reply(

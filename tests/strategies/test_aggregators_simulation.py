@@ -137,8 +137,8 @@ def test_dp_runs_record_their_settings_and_the_accounted_epsilon(runs: dict[str,
     assert agg["clip_norm"] == 1.0 and agg["noise_multiplier"] == 0.5 and agg["num_sampled_clients"] == 3
     assert agg["noise_stdv"] == pytest.approx(0.5 * 1.0 / 3)
     assert agg["accountant"]["sampling"] == "no-amplification" and agg["accountant"]["population"] == 4
-    (spent,) = log["/fl/round/privacy"]
+    (spent,) = log["/fl/round/update-privacy"]
     assert spent["round"] == 1 and spent["releases"] == 1 and 0 < spent["epsilon"] < math.inf
     client = read_log(runs["dp-client"] / "rounds.mcap")
     assert client["/fl/aggregation"][0]["accountant"]["method"] == "none"  # no noise: clipping only, no epsilon
-    assert not client["/fl/round/privacy"]
+    assert not client["/fl/round/update-privacy"]
