@@ -22,8 +22,9 @@ from fltp_flower.recording.mcap_log import read_log
 from fltp_flower.serverapp.app import main as fltp_main
 
 pytestmark = pytest.mark.slow
-SERVER = {**tiny_client_app.CLIENT_CONFIG, "strategy": "fltp-dr", "f1": 0.75, "nu": 1, "num-server-rounds": 1,
-          "record-scenes": 0}
+BASE = {"data": "synthetic:tiny", "model": "hivt-64", "batch-size": 16, "local-epochs": 1, "lr": 0.003, "seed": 7,
+        "val-size": 8, "record-scenes": 0, "strategy": "fltp-dr", "nu": 1}
+SERVER = {**BASE, "f1": 0.75, "num-server-rounds": 1}
 CLIP = 0.05  # client-side DP clipping norm, far below the unclipped update's norm
 CONFIGS: dict[str, dict[str, object]] = {
     "builtin": {},
@@ -59,6 +60,7 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     def main(grid: Grid, context: Context) -> None:
         for name, extra in CONFIGS.items():
             run_config = {**SERVER, **extra, "output-dir": str(root / name)}
+            tiny_client_app.write_run_config(run_config)
             fltp_main(grid, Context(run_id=context.run_id, node_id=context.node_id, node_config={},
                                     state=RecordDict(), run_config=run_config))
             print(f"[test] {name} done", flush=True)
@@ -68,6 +70,7 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
             mp.setenv(key, value)
         mp.setenv("PYTHONPATH", os.environ.get("PYTHONPATH", ""))  # Ray's backend rewrites it; restored after
         mp.setenv("FLTP_DATA_HOME", str(root / "data"))  # the tiny city, generated here (server and clients)
+        mp.setenv(tiny_client_app.RUN_CONFIG_FILE, str(root / "run-config.json"))
         run_simulation(server_app=server, client_app=tiny_client_app.app, num_supernodes=4,
                        backend_config={"client_resources": {"num_cpus": 1, "num_gpus": 0.0},
                                        "init_args": {"num_cpus": 2}})
