@@ -53,6 +53,9 @@ class RunConfig:
     mixture: str = ""  # training mixture "p_H,p_M,p_E" of the clients' data (paper Panel A); "" = all of it
     mixture_size: int = 0  # scenes the mixture draws; 0 = the largest its shares allow
     loss_sample: int = 0  # selection values over a fixed, seeded sample of this many of a client's scenes; 0 = all
+    attack: str = ""  # simulated poisoning: "" (none) | "sign-flip" | "scale-to-target" (clientapp/faults.py)
+    attack_clients: str = ""  # the attacking client ids, comma-separated ("0,3")
+    attack_scale: float = 1.0  # s of the attack: g − s·(t − g) (sign-flip) or g + s·(0 − g) (scale-to-target)
 
     def mixture_tuple(self) -> tuple[float, float, float] | None:
         """`mixture` as (p_H, p_M, p_E), None when empty; ValueError naming the key when malformed."""

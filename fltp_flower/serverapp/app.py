@@ -20,6 +20,7 @@ from flwr.serverapp import Grid, ServerApp
 
 from fltp_flower import __version__
 from fltp_flower.central import save_atomic
+from fltp_flower.clientapp.faults import attack_plan
 from fltp_flower.config import RunConfig, runs_home
 from fltp_flower.data.errors import DataError
 from fltp_flower.data.files import atomic_write_text
@@ -105,9 +106,10 @@ def main(grid: Grid, context: Context) -> None:
     """Run FLTP / FLTP-NLL / FLTP-AU / FLTP-DR (or a baseline) as the run config says."""
     run_config = dict(context.run_config)
     cfg = RunConfig.from_flower(run_config)
-    try:  # a malformed mixture or mixture-size, checked before anything is written or waited for
+    try:  # a malformed mixture, mixture-size or attack, checked before anything is written or waited for
         cfg.mixture_tuple()
         cfg.mixture_scenes()
+        attack_plan(run_config)
     except ValueError as exc:
         print(f"[fltp] cannot start: {exc}", flush=True)
         return
