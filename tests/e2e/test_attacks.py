@@ -9,6 +9,7 @@ run must stay as good as that aggregator's honest run."""
 from __future__ import annotations
 
 import math
+import subprocess
 
 import pytest
 
@@ -48,3 +49,16 @@ def test_one_sign_flipping_client(flower, name: str, aggregator: dict, degrades:
         assert attacked[1] > attacked[0], attacked  # the first poisoned round makes the model worse than before
     else:
         assert attacked[2] <= honest[2] + MARGIN, (honest, attacked)
+
+
+def test_an_attack_without_clients_is_refused_in_one_line_before_anything_is_written(flower) -> None:
+    before = set(flower.runs_home.glob("*")) if flower.runs_home.exists() else set()
+    proc = subprocess.run(flower.command(2, **{**COMMON, "attack": "sign-flip"}), env=flower.env,
+                          capture_output=True, text=True, timeout=600, check=False)
+    text = proc.stdout + proc.stderr
+    refusals = [line for line in text.splitlines() if "[fltp]" in line]
+    assert len(refusals) == 1, text[-3000:]
+    assert refusals[0].startswith("[fltp] cannot start: run-config attack='sign-flip' needs attack-clients"), refusals
+    assert "[ROUND" not in text
+    after = set(flower.runs_home.glob("*")) if flower.runs_home.exists() else set()
+    assert after == before  # nothing written
