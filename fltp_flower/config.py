@@ -67,6 +67,9 @@ class RunConfig:
     norm: str = "federated"  # "federated" (clients report raw feature min/max) | "public" (fixed public bounds)
     report_epsilon: str = ""  # ε of each loss / κ̄_c report (client-side Laplace noise); "" or 0 = no noise
     loss_clip: float = 10.0  # with report-epsilon: a reported loss is clipped to [0, loss-clip] (the sensitivity)
+    attack: str = ""  # simulated poisoning: "" (none) | "sign-flip" | "scale-to-target" (clientapp/faults.py)
+    attack_clients: str = ""  # the attacking client ids, comma-separated ("0,3")
+    attack_scale: float = 1.0  # s of the attack: g − s·(t − g) (sign-flip) or g + s·(0 − g) (scale-to-target)
 
     def mixture_tuple(self) -> tuple[float, float, float] | None:
         """`mixture` as (p_H, p_M, p_E), None when empty; ValueError naming the key when malformed."""

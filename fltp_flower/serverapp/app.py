@@ -21,6 +21,7 @@ from flwr.serverapp.exception import PrivacyBudgetExhausted
 
 from fltp_flower import __version__
 from fltp_flower.central import save_atomic
+from fltp_flower.clientapp.faults import attack_plan
 from fltp_flower.config import RunConfig, runs_home
 from fltp_flower.data.errors import DataError
 from fltp_flower.data.files import atomic_write_text
@@ -108,10 +109,11 @@ def main(grid: Grid, context: Context) -> None:
     """Run FLTP / FLTP-NLL / FLTP-AU / FLTP-DR (or a baseline) as the run config says."""
     run_config = dict(context.run_config)
     cfg = RunConfig.from_flower(run_config)
-    try:  # a malformed mixture, mixture-size, norm or report-epsilon, checked before anything is written
+    try:  # a malformed mixture, mixture-size, norm, report-epsilon or attack, checked before anything is written
         cfg.mixture_tuple()
         cfg.mixture_scenes()
         norm, noise = norm_mode(cfg.norm), report_noise(cfg.report_epsilon, cfg.loss_clip)
+        attack_plan(run_config)
     except ValueError as exc:
         print(f"[fltp] cannot start: {exc}", flush=True)
         return
