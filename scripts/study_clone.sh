@@ -12,7 +12,10 @@
 # in progress. Logs: experiments/<study>/<size>/<cell>/seed<k>-<key>.{mcap,csv}; a log appears only once its
 # run finished (written atomically), so `sync` can run at any time.
 # Environment: SIZE (default small), KEEP_MODELS=DIR (keep each final model there), PARALLEL=N (runs at once,
-# `fltp experiment run --parallel`), CELLS=a,b (only these cells: `--cells`, for one study), VENV (default .venv here).
+# `fltp experiment run --parallel`), CELLS=a,b (only these cells: `--cells`, for one study), VENV (default .venv here),
+# FLTP_RUNS_HOME (default CLONE-runs, beside the clone: a run in progress keeps its checkpoints on the same disk as
+# the clone, so a later `start` of the same code resumes it even on a machine whose home folder was reset),
+# KEEP_CODE=1 (start without updating the clone: the run in progress resumes, as it needs the code it began with).
 set -euo pipefail
 cmd=${1:?start|sync|stop}; clone=$(realpath -m "${2:?CLONE folder}"); shift 2
 main=$(cd "$(dirname "$0")/.." && pwd)
@@ -22,13 +25,16 @@ venv=${VENV:-$main/.venv}
 case "$cmd" in
 start)
   if [ -e "$pidfile" ] && kill -0 "$(cat "$pidfile")" 2>/dev/null; then echo "already running: PID $(cat "$pidfile")"; exit 1; fi
-  if [ -d "$clone/.git" ]; then
+  if [ -d "$clone/.git" ] && [ -n "${KEEP_CODE:-}" ]; then
+    echo "keeping the clone's code at $(git -C "$clone" rev-parse --short HEAD) (KEEP_CODE): its run in progress resumes"
+  elif [ -d "$clone/.git" ]; then
     git -C "$clone" fetch -q "$main" HEAD && git -C "$clone" reset -q --hard FETCH_HEAD
   else
     git clone -q "$main" "$clone"
   fi
   studies=${*:-"fl-vs-local complexity-grid beyond f1 nu uncertainty mixture"}
   cd "$clone"
+  export FLTP_RUNS_HOME=${FLTP_RUNS_HOME:-$clone-runs}
   export PYTHONPATH="$clone" FLWR_TELEMETRY_ENABLED=0 FLWR_DISABLE_UPDATE_CHECK=1 \
     FLWR_DISABLE_RUNTIME_DEPENDENCY_INSTALLATION=1 RAY_ACCEL_ENV_VAR_OVERRIDE_ON_ZERO=0 PATH="$venv/bin:$PATH"
   keep=${KEEP_MODELS:+--keep-models $KEEP_MODELS}; only=${CELLS:+--cells $CELLS}

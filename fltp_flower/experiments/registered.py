@@ -91,3 +91,38 @@ def seeds_for_power(effect: float, sd: float, level: float, target: float = 0.8,
         if power(n, effect, sd, level) >= target:
             return n
     raise ValueError(f"{most} seeds do not reach power {target} for effect {effect} m at sd {sd} m")
+
+
+MARGIN_M = 0.10  # docs/preregistration.md §3: |mean minFDE difference| below this is "no practical difference"
+EFFECT_M = 0.15  # §4: the true difference the seeds are powered for
+SD_FLOOR_M = 0.16  # §4: the largest paired sd seen at size small (FLTP-DR − High Loss, α = 0.1)
+OUTCOME = "minFDE"  # §2: at the final round
+
+
+def registered_rows(diffs: dict[str, Sequence[float]], margin: float = MARGIN_M) -> list[dict[str, object]]:
+    """The registered family ({"contender − reference": per-seed differences}) -> one row per comparison: seeds,
+    mean [95 % interval], Holm-adjusted p, TOST p, verdict."""
+    names = list(diffs)
+    adjusted = holm([paired_t(diffs[n])[1] for n in names])
+    rows = []
+    for name, p in zip(names, adjusted, strict=True):
+        v = verdict(diffs[name], p, margin)
+        rows.append({"comparison": name, "seeds": len(diffs[name]),
+                     f"Δ{OUTCOME} [95 %]": f"{v.mean:+.3f} [{v.low:+.3f}, {v.high:+.3f}]",
+                     "p (Holm)": f"{v.p_holm:.3g}", "p (TOST)": f"{v.p_tost:.3g}", "verdict": v.label})
+    return rows
+
+
+def seeds_needed(diffs: dict[str, Sequence[float]], effect: float = EFFECT_M, floor: float = SD_FLOOR_M,
+                 family: int = 3) -> tuple[float, int]:
+    """§4's rule: sigma = max(the paired differences' sd pooled over the comparisons, `floor`), and the fewest
+    seeds with power 0.8 for `effect` at level 0.05 / `family`. Returns (sigma, n)."""
+    squares, dof = 0.0, 0
+    for d in diffs.values():
+        x = np.asarray(d, dtype=float)
+        if x.size >= 2:
+            squares += float(((x - x.mean()) ** 2).sum())
+            dof += x.size - 1
+    pooled = math.sqrt(squares / dof) if dof else 0.0
+    sigma = max(pooled, floor)
+    return sigma, seeds_for_power(effect, sigma, 0.05 / family)

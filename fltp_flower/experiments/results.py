@@ -388,6 +388,23 @@ def _pairs_section(study: Study, final: pd.DataFrame) -> list[str]:
              "interval, `*` where it excludes 0):"), "", _markdown(table), ""]
 
 
+def _registered_section(study: Study, final: pd.DataFrame) -> list[str]:
+    """The registered test (docs/preregistration.md) on `Study.registered` (none without)."""
+    from fltp_flower.experiments import registered as reg
+
+    if not study.registered:
+        return []
+    diffs = {}
+    for cell, other in study.registered:
+        a, b = paired_runs(final, cell, other)
+        diffs[f"{cell} − {other}"] = (a[reg.OUTCOME] - b[reg.OUTCOME]).to_list()
+    table = pd.DataFrame(reg.registered_rows(diffs))
+    return [(f"The registered test (docs/preregistration.md): {reg.OUTCOME} at the final round, paired t over "
+             f"the seeds both cells have, Holm's correction over these {len(diffs)} comparisons, TOST with margin "
+             f"±{reg.MARGIN_M:.2f} m; lower is better, so *holds* means the contender is better:"), "",
+            _markdown(table), ""]
+
+
 def write_report(study: Study, size: str, seeds: list[int] | None, root: Path) -> Path:
     """results.csv, results.md and figures (curves.png, selection-<cell>.png) in `<root>/<study>/<size>/`,
     rebuilt from the round logs alone. Returns the results.md path."""
@@ -428,7 +445,7 @@ def write_report(study: Study, size: str, seeds: list[int] | None, root: Path) -
          f"difference to the reference cell (`{study.reference}` of the same group; same seed: same partition "
          "and initial model) with a 95 % paired-t interval, `*` where it excludes 0. CV = constant velocity on "
          "the same validation scenes."), "",
-        _markdown(table), "", *_stratum_section(study, final, order), *_round_section(study, results, order),
+        _markdown(table), "", *_registered_section(study, final), *_stratum_section(study, final, order), *_round_section(study, results, order),
         *_contender_section(study, final, order),
         *_pairs_section(study, final),
         *_corpus_section([(j.cell.name, j.seed, loaded[j.log].clients) for j in federated], order),

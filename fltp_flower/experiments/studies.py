@@ -94,6 +94,7 @@ class Study:
     by_stratum: bool = False  # the report also tabulates each cell's final metrics per validation stratum E / M / H
     by_round: bool = False  # the report also compares the cells at every evaluated round (claims on convergence)
     pairs: tuple[tuple[str, str], ...] = ()
+    registered: tuple[tuple[str, str], ...] = ()  # the pre-registered family (contender, reference): verdicts
 
     def reference_of(self, cell: str, names: list[str]) -> str:
         """The cell `cell` is compared with (see the class docstring)."""
@@ -240,7 +241,8 @@ STUDIES: dict[str, Study] = {s.name: s for s in (
           pairs=(("fltp-dr-prob-hajek", "fltp-dr-prob"), ("fltp-dr-stale2", "fltp-dr"))),
     Study("decisive", "Random, High Loss and FLTP-DR at alpha = 0.1 in a federation of 50 vehicles where the "
           "rules train different vehicles (issue 26; settings provisional until the pilot)", _decisive, "random",
-          sizes=("fleet",), seeds={"fleet": PILOT_SEEDS}, contender="fltp-dr"),
+          sizes=("fleet",), seeds={"fleet": PILOT_SEEDS}, contender="fltp-dr",
+          registered=(("fltp-dr", "random"), ("fltp-dr", "high-loss"), ("high-loss", "random"))),
     Study("composition", "FLTP-DR with Flower's FedAvg, FedProx, FedAdam, a trimmed mean, DP at two noise levels, "
           "and a sign-flipping vehicle under FedAvg and the trimmed mean (issue 27)", _composition, "fedavg",
           sizes=("small",), seeds={"small": (1, 2)},

@@ -1,7 +1,8 @@
-"""FLTP-DR over each of Flower's aggregators and DP wrappers, end to end through Flower's simulation engine: the
-app's real ServerApp `main` (once per configuration, in one simulation) and its real ClientApp handlers on the tiny
-built-in city. The same seed gives the same initial model, the same round-1 selection and the same local updates
-in every configuration, so the aggregates can be compared with each other."""
+"""FLTP-DR over each of Flower's aggregators and DP wrappers, and a sign-flipping vehicle against FedAvg and two
+robust aggregators, end to end through Flower's simulation engine: the app's real ServerApp `main` (once per
+configuration, in one simulation) and its real ClientApp handlers on the tiny built-in city. The same seed gives
+the same initial model, the same round-1 selection and the same local updates in every configuration, so the
+aggregates can be compared with each other."""
 
 from __future__ import annotations
 
@@ -23,7 +24,8 @@ from fltp_flower.serverapp.app import main as fltp_main
 
 pytestmark = pytest.mark.slow
 BASE = {"data": "synthetic:tiny", "model": "hivt-64", "batch-size": 16, "local-epochs": 1, "lr": 0.003, "seed": 7,
-        "val-size": 8, "record-scenes": 0, "strategy": "fltp-dr", "nu": 1}
+        "val-size": 8, "record-scenes": 0, "strategy": "fltp-dr", "nu": 1,
+        "num-clients": 4}  # the ServerApp waits for the 4 simulated nodes to connect
 SERVER = {**BASE, "f1": 0.75, "num-server-rounds": 1}
 CLIP = 0.05  # client-side DP clipping norm, far below the unclipped update's norm
 CONFIGS: dict[str, dict[str, object]] = {
@@ -42,10 +44,22 @@ CONFIGS: dict[str, dict[str, object]] = {
     "dp-server": {"dp": "server-fixed", "dp-clip-norm": 1.0, "dp-noise-multiplier": 0.5},
     "dp-client": {"dp": "client-fixed", "dp-clip-norm": CLIP, "dp-noise-multiplier": 0.0},
 }
+# one vehicle of four returns g - 30 (t - g) in every round (docs/faults.md: at s = 1 the effect is lost in the
+# noise of 2 rounds on the tiny city); all four train, from the early checkpoint, so honest rounds improve it
+POISON = {"strategy": "fltp", "f1": 1.0, "num-server-rounds": 2, "init": "builtin:hivt-64-early"}
+ATTACK = {"attack": "sign-flip", "attack-clients": "0", "attack-scale": 30.0}
+ROBUST = {"fedavg": {}, "trimmed": {"aggregator": "fedtrimmedavg", "aggregator-args": "beta=0.25"},  # 1 of 4 cut
+          "krum": {"aggregator": "krum", "aggregator-args": "num_malicious_nodes=1"}}
+for _name, _keys in ROBUST.items():
+    CONFIGS[f"honest-{_name}"] = {**POISON, **_keys}
+    CONFIGS[f"poisoned-{_name}"] = {**POISON, **_keys, **ATTACK}
+MARGIN = 0.01  # m of minADE: the attack costs FedAvg several times this
 CLASS = {"builtin": "FedAvg (built-in, streaming)", "fedavg": "FedAvg", "fedprox": "FedProx", "fedadam": "FedAdam",
          "fedyogi": "FedYogi", "fedadagrad": "FedAdagrad", "fedavgm": "FedAvgM", "fedmedian": "FedMedian",
          "fedtrimmedavg": "FedTrimmedAvg", "krum": "Krum", "multikrum": "MultiKrum", "bulyan": "Bulyan",
-         "dp-server": "FedAvg", "dp-client": "FedAvg"}
+         "dp-server": "FedAvg", "dp-client": "FedAvg", **{f"{k}-{a}": c for a, c in (
+             ("fedavg", "FedAvg (built-in, streaming)"), ("trimmed", "FedTrimmedAvg"), ("krum", "Krum"))
+             for k in ("honest", "poisoned")}}
 
 
 @pytest.fixture(scope="module")
@@ -58,12 +72,15 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
     @server.main()
     def main(grid: Grid, context: Context) -> None:
-        for name, extra in CONFIGS.items():
-            run_config = {**SERVER, **extra, "output-dir": str(root / name)}
+        def run(name: str, run_config: dict) -> None:
             tiny_client_app.write_run_config(run_config)
             fltp_main(grid, Context(run_id=context.run_id, node_id=context.node_id, node_config={},
                                     state=RecordDict(), run_config=run_config))
-            print(f"[test] {name} done", flush=True)
+
+        for name, extra in CONFIGS.items():
+            run(name, {**SERVER, **extra, "output-dir": str(root / name)})
+        # a malformed attack (no attacking clients) ends the run before anything is written
+        run("bad-attack", {**SERVER, "attack": "sign-flip", "output-dir": str(root / "bad-attack")})
 
     with pytest.MonkeyPatch.context() as mp:
         for key, value in {**QUIET_FLOWER_ENV, "OMP_NUM_THREADS": "1"}.items():
@@ -74,6 +91,7 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
         run_simulation(server_app=server, client_app=tiny_client_app.app, num_supernodes=4,
                        backend_config={"client_resources": {"num_cpus": 1, "num_gpus": 0.0},
                                        "init_args": {"num_cpus": 2}})
+    assert not (root / "bad-attack").exists()
     out = {}
     for name in CONFIGS:
         found = sorted((root / name).glob("*/final_model.pt"))
@@ -98,6 +116,8 @@ def _initial() -> np.ndarray:
 def test_every_aggregator_and_dp_mode_runs_fltp_dr_with_the_same_selection(runs: dict[str, Path]) -> None:
     picks = {}
     for name, run in runs.items():
+        if name.startswith(("honest-", "poisoned-")):
+            continue
         log = read_log(run / "rounds.mcap")
         (agg,) = log["/fl/aggregation"]
         assert agg["aggregator"] == CLASS[name], name
@@ -116,7 +136,8 @@ def test_every_aggregator_and_dp_mode_runs_fltp_dr_with_the_same_selection(runs:
 
 
 def test_the_aggregates_relate_as_their_maths_says(runs: dict[str, Path]) -> None:
-    initial, final = _initial(), {name: _final(run) for name, run in runs.items()}
+    initial, final = _initial(), {name: _final(run) for name in CONFIGS if not name.startswith(("honest-", "poisoned-"))
+                                  for run in [runs[name]]}
     step = {name: float(np.linalg.norm(f - initial)) for name, f in final.items()}
     assert step["builtin"] > 0
     # Flower's FedAvg on the validated updates is the built-in streaming weighted mean
@@ -145,3 +166,26 @@ def test_dp_runs_record_their_settings_and_the_accounted_epsilon(runs: dict[str,
     client = read_log(runs["dp-client"] / "rounds.mcap")
     assert client["/fl/aggregation"][0]["accountant"]["method"] == "none"  # no noise: clipping only, no epsilon
     assert not client["/fl/round/update-privacy"]
+
+
+def _min_ade(run: Path) -> dict[int, float]:
+    log = read_log(run / "rounds.mcap")
+    assert not log["/fl/round/failures"], log["/fl/round/failures"]  # the poisoned update passes every check
+    for m in log["/fl/round/train"]:  # all four trained, the attacker included, in both rounds
+        assert sorted(c["id"] for c in m["clients"]) == [0, 1, 2, 3]
+    return {m["round"]: float(m["metrics"]["minADE"]) for m in log["/fl/round/eval"]}
+
+
+def test_a_sign_flipping_vehicle_degrades_fedavg_but_not_a_trimmed_mean_or_krum(runs: dict[str, Path]) -> None:
+    ade = {name: _min_ade(runs[name]) for name in CONFIGS if name.startswith(("honest-", "poisoned-"))}
+    for name, values in ade.items():
+        assert sorted(values) == [0, 1, 2] and values[0] == ade["honest-fedavg"][0], name  # same initial model
+    assert min(ade["honest-fedavg"][1], ade["honest-fedavg"][2]) < ade["honest-fedavg"][0]  # honest rounds help
+    # FedAvg: the attacker moves the model, and its first round makes it worse than before
+    assert ade["poisoned-fedavg"][2] > ade["honest-fedavg"][2] + MARGIN, ade
+    assert ade["poisoned-fedavg"][1] > ade["poisoned-fedavg"][0], ade
+    # a trimmed mean cutting one of four at each end keeps the attacked run as good as its honest run
+    assert ade["poisoned-trimmed"][2] <= ade["honest-trimmed"][2] + MARGIN, ade
+    # Krum (f = 1) never picks the far-away attacker, whose presence leaves the honest updates' scores unchanged:
+    # the attacked run is the honest run
+    np.testing.assert_allclose(_final(runs["poisoned-krum"]), _final(runs["honest-krum"]), rtol=0, atol=1e-6)

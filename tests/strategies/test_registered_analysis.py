@@ -59,3 +59,19 @@ def test_power_matches_simulation_and_the_seed_count_is_the_smallest_reaching_it
     assert power(k, 0.1, 0.1, 0.05 / 3) >= 0.8 > power(k - 1, 0.1, 0.1, 0.05 / 3)
     with pytest.raises(ValueError, match="do not reach power"):
         seeds_for_power(0.001, 1.0, 0.05, most=10)
+
+
+def test_the_registered_rows_adjust_within_the_family_and_the_seed_rule_floors_sigma() -> None:
+    from fltp_flower.experiments.registered import registered_rows, seeds_needed
+
+    better = [-0.30, -0.25, -0.35, -0.28, -0.32, -0.27]
+    rows = registered_rows({"a − b": better, "a − c": [0.5, -0.6, 0.3, -0.2]})
+    assert [r["comparison"] for r in rows] == ["a − b", "a − c"] and rows[0]["seeds"] == 6
+    assert rows[0]["verdict"] == "holds" and rows[1]["verdict"].startswith("inconclusive")
+    raw = paired_t(better)[1]
+    assert float(rows[0]["p (Holm)"]) == pytest.approx(2 * raw, rel=1e-2)  # the smaller of two p, times 2
+    sigma, n = seeds_needed({"x": [0.0, 0.01], "y": [0.0, 0.01]}, effect=0.15, floor=0.16, family=3)
+    assert sigma == 0.16 and n == seeds_for_power(0.15, 0.16, 0.05 / 3)
+    sigma, n = seeds_needed({"x": [0.0, 0.3], "y": [0.1, 0.4, 0.1]}, floor=0.16)  # pooled over 3 dof
+    pooled = np.sqrt((0.3**2 / 2 + 2 * np.var([0.1, 0.4, 0.1], ddof=1)) / 3)
+    assert sigma == pytest.approx(pooled) and n == seeds_for_power(0.15, pooled, 0.05 / 3)
