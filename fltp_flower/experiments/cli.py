@@ -103,6 +103,24 @@ def run_cmd(study: str, size: str = "small", seeds: str | None = SEEDS_OPTION,
         typer.echo(f"[experiment] report: {write_report(s, size, _seeds(seeds), root)}")
 
 
+@experiment_app.command("power")
+def power_cmd(study: str, size: str = "fleet", seeds: str | None = SEEDS_OPTION, root: Path = ROOT_OPTION) -> None:
+    """docs/preregistration.md §4 from finished (pilot) runs: the registered differences per seed, sigma and the
+    number of seeds it asks for."""
+    from fltp_flower.experiments import registered as reg
+    from fltp_flower.experiments.results import final_results, registered_diffs
+
+    s = _study(study, size)
+    if not s.registered:
+        raise typer.BadParameter(f"study {study!r} has no registered comparisons", param_hint="STUDY")
+    diffs = registered_diffs(s, final_results(s, size, _seeds(seeds), root))
+    for name, d in diffs.items():
+        typer.echo(f"{name}: {reg.OUTCOME} differences {[round(x, 3) for x in d]}")
+    sigma, n = reg.seeds_needed(diffs)
+    typer.echo(f"sigma = {sigma:.3f} m (pooled, floor {reg.SD_FLOOR_M} m); seeds for power 0.8 at "
+               f"{reg.EFFECT_M} m, level 0.05/{len(diffs)}: {n}")
+
+
 @experiment_app.command("report")
 def report_cmd(study: str, size: str = "small", seeds: str | None = SEEDS_OPTION,
                root: Path = ROOT_OPTION) -> None:

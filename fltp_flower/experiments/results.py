@@ -388,16 +388,33 @@ def _pairs_section(study: Study, final: pd.DataFrame) -> list[str]:
              "interval, `*` where it excludes 0):"), "", _markdown(table), ""]
 
 
+def registered_diffs(study: Study, final: pd.DataFrame) -> dict[str, list[float]]:
+    """{"contender − reference": per-seed differences of the registered outcome} over `Study.registered`."""
+    from fltp_flower.experiments.registered import OUTCOME
+
+    diffs = {}
+    for cell, other in study.registered:
+        a, b = paired_runs(final, cell, other)
+        diffs[f"{cell} − {other}"] = (a[OUTCOME] - b[OUTCOME]).to_list()
+    return diffs
+
+
+def final_results(study: Study, size: str, seeds: list[int] | None, root: Path) -> pd.DataFrame:
+    """The final-round rows of the study's finished federated runs under `root` (as the report reads them)."""
+    from viz.load import load_run
+
+    todo = jobs(study, size, seeds, root)
+    federated = [j for j in todo if j.log.exists() and not j.cell.central]
+    return final_rows(collect(todo, {j.log: load_run(j.log) for j in federated}))
+
+
 def _registered_section(study: Study, final: pd.DataFrame) -> list[str]:
     """The registered test (docs/preregistration.md) on `Study.registered` (none without)."""
     from fltp_flower.experiments import registered as reg
 
     if not study.registered:
         return []
-    diffs = {}
-    for cell, other in study.registered:
-        a, b = paired_runs(final, cell, other)
-        diffs[f"{cell} − {other}"] = (a[reg.OUTCOME] - b[reg.OUTCOME]).to_list()
+    diffs = registered_diffs(study, final)
     table = pd.DataFrame(reg.registered_rows(diffs))
     return [(f"The registered test (docs/preregistration.md): {reg.OUTCOME} at the final round, paired t over "
              f"the seeds both cells have, Holm's correction over these {len(diffs)} comparisons, TOST with margin "

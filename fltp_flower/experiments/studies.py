@@ -249,7 +249,7 @@ STUDIES: dict[str, Study] = {s.name: s for s in (
           pairs=(("poisoned-trimmed-mean", "trimmed-mean"), ("poisoned-trimmed-mean", "poisoned-fedavg"))),
     Study("smoke", "two federated cells of two rounds and a one-epoch centralized cell on synthetic:tiny (the "
           "CI end-to-end test)", _smoke, "random",
-          sizes=("smoke",), seeds={"smoke": (0,)}),
+          sizes=("smoke",), seeds={"smoke": (0,)}, registered=(("fltp-dr", "random"),)),
 )}
 
 

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from fltp_flower.experiments.jobs import is_finished, jobs, kept_model_path
-from fltp_flower.experiments.results import write_report
+from fltp_flower.experiments.results import final_results, registered_diffs, write_report
 from fltp_flower.experiments.runner import run_study
 from fltp_flower.experiments.studies import get_study
 
@@ -48,6 +48,11 @@ def test_smoke_study_runs_skips_finished_cells_and_rebuilds_its_report(flower, t
               if line.startswith("| ") and not line.startswith("| cell")}
     assert set(scenes) == {"random", "fltp-dr"} and scenes["random"] == scenes["fltp-dr"] and int(scenes["random"]) > 0
     assert (report.parent / "curves.png").stat().st_size > 0
+    # the registered test's table (one seed: no interval, so inconclusive) and the pilot's power rule
+    assert "The registered test" in text and "| fltp-dr − random | 1 |" in text and "inconclusive" in text
+    diffs = registered_diffs(study, final_results(study, "smoke", None, root))
+    final = results[results["round"] == 2].set_index("cell")["minFDE"]
+    assert diffs == {"fltp-dr − random": [pytest.approx(final["fltp-dr"] - final["random"])]}
     first_csv = (report.parent / "results.csv").read_bytes()
 
     again: list[str] = []
