@@ -120,21 +120,6 @@ def test_a_mixture_size_without_a_mixture_is_refused_in_one_line_before_anything
     assert after == before  # nothing written
 
 
-def test_node_ids_in_simulation_is_refused_in_one_line_before_anything_is_written(flower, tmp_path) -> None:
-    table = tmp_path / "node-ids.csv"
-    table.write_text(f"0,sha256:{'0' * 64}\n")
-    before = set(flower.runs_home.glob("*")) if flower.runs_home.exists() else set()
-    proc = subprocess.run(flower.command(2, **{**CONFIG, "node-ids": str(table)}), env=flower.env,
-                          capture_output=True, text=True, timeout=600, check=False)
-    text = proc.stdout + proc.stderr
-    refusals = [line for line in text.splitlines() if "[fltp]" in line]
-    assert len(refusals) == 1, text[-3000:]
-    assert refusals[0].startswith("[fltp] cannot start: node-ids needs a deployment with SuperNode"), refusals
-    assert "[ROUND" not in text
-    after = set(flower.runs_home.glob("*")) if flower.runs_home.exists() else set()
-    assert after == before  # nothing written
-
-
 EARLY = {**CONFIG, "init": "builtin:hivt-64-early", "lr": 0.003, "local-epochs": 3}  # `make run`'s start
 
 

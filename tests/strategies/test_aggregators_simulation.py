@@ -6,6 +6,8 @@ aggregates can be compared with each other."""
 
 from __future__ import annotations
 
+import contextlib
+import io
 import math
 import os
 from pathlib import Path
@@ -17,6 +19,11 @@ from flwr.app import Context, RecordDict
 from flwr.serverapp import Grid, ServerApp
 from support import tiny_client_app
 
+from fltp_flower import protocol as P
+from fltp_flower import report_privacy as RP
+from fltp_flower.clientapp.data import load_client_data
+from fltp_flower.config import RunConfig
+from fltp_flower.data.complexity import complexity
 from fltp_flower.flower_processes import QUIET_FLOWER_ENV
 from fltp_flower.models.registry import model_family
 from fltp_flower.recording.mcap_log import read_log
@@ -54,10 +61,14 @@ for _name, _keys in ROBUST.items():
     CONFIGS[f"honest-{_name}"] = {**POISON, **_keys}
     CONFIGS[f"poisoned-{_name}"] = {**POISON, **_keys, **ATTACK}
 MARGIN = 0.01  # m of minADE: the attack costs FedAvg several times this
+# what selection reveals (docs/threat-model.md §6): public normalisation bounds and noisy loss / κ̄_c reports
+EPS = 0.5
+CONFIGS["public-noisy"] = {"norm": "public", "report-epsilon": EPS, "loss-clip": 8.0}
+REFUSED = {"bad-attack": lambda table: {"attack": "sign-flip"}, "node-ids": lambda table: {"node-ids": str(table)}}
 CLASS = {"builtin": "FedAvg (built-in, streaming)", "fedavg": "FedAvg", "fedprox": "FedProx", "fedadam": "FedAdam",
          "fedyogi": "FedYogi", "fedadagrad": "FedAdagrad", "fedavgm": "FedAvgM", "fedmedian": "FedMedian",
          "fedtrimmedavg": "FedTrimmedAvg", "krum": "Krum", "multikrum": "MultiKrum", "bulyan": "Bulyan",
-         "dp-server": "FedAvg", "dp-client": "FedAvg", **{f"{k}-{a}": c for a, c in (
+         "dp-server": "FedAvg", "dp-client": "FedAvg", "public-noisy": "FedAvg (built-in, streaming)", **{f"{k}-{a}": c for a, c in (
              ("fedavg", "FedAvg (built-in, streaming)"), ("trimmed", "FedTrimmedAvg"), ("krum", "Krum"))
              for k in ("honest", "poisoned")}}
 
@@ -69,6 +80,7 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
     root = tmp_path_factory.mktemp("aggregators")
     server = ServerApp()
+    refusals: dict[str, list[str]] = {}
 
     @server.main()
     def main(grid: Grid, context: Context) -> None:
@@ -79,8 +91,14 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
         for name, extra in CONFIGS.items():
             run(name, {**SERVER, **extra, "output-dir": str(root / name)})
-        # a malformed attack (no attacking clients) ends the run before anything is written
-        run("bad-attack", {**SERVER, "attack": "sign-flip", "output-dir": str(root / "bad-attack")})
+        # refused in one line before anything is written: a malformed attack (no attacking clients), and the
+        # operator's node-ids file in a simulation (its nodes have no registered keys)
+        table = root / "node-ids.csv"
+        table.write_text(f"0,sha256:{'0' * 64}\n")
+        for name, extra in REFUSED.items():
+            with contextlib.redirect_stdout(io.StringIO()) as said:
+                run(name, {**SERVER, **extra(table), "output-dir": str(root / name)})
+            refusals[name] = [line for line in said.getvalue().splitlines() if "[fltp]" in line]
 
     with pytest.MonkeyPatch.context() as mp:
         for key, value in {**QUIET_FLOWER_ENV, "OMP_NUM_THREADS": "1"}.items():
@@ -91,7 +109,10 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
         run_simulation(server_app=server, client_app=tiny_client_app.app, num_supernodes=4,
                        backend_config={"client_resources": {"num_cpus": 1, "num_gpus": 0.0},
                                        "init_args": {"num_cpus": 2}})
-    assert not (root / "bad-attack").exists()
+    for name, start in {"bad-attack": "run-config attack='sign-flip' needs attack-clients",
+                        "node-ids": "node-ids needs a deployment with SuperNode"}.items():
+        assert not (root / name).exists(), name
+        assert len(refusals[name]) == 1 and refusals[name][0].startswith(f"[fltp] cannot start: {start}"), refusals
     out = {}
     for name in CONFIGS:
         found = sorted((root / name).glob("*/final_model.pt"))
@@ -116,7 +137,7 @@ def _initial() -> np.ndarray:
 def test_every_aggregator_and_dp_mode_runs_fltp_dr_with_the_same_selection(runs: dict[str, Path]) -> None:
     picks = {}
     for name, run in runs.items():
-        if name.startswith(("honest-", "poisoned-")):
+        if name.startswith(("honest-", "poisoned-")) or name == "public-noisy":
             continue
         log = read_log(run / "rounds.mcap")
         (agg,) = log["/fl/aggregation"]
@@ -136,8 +157,8 @@ def test_every_aggregator_and_dp_mode_runs_fltp_dr_with_the_same_selection(runs:
 
 
 def test_the_aggregates_relate_as_their_maths_says(runs: dict[str, Path]) -> None:
-    initial, final = _initial(), {name: _final(run) for name in CONFIGS if not name.startswith(("honest-", "poisoned-"))
-                                  for run in [runs[name]]}
+    initial, final = _initial(), {name: _final(runs[name]) for name in CONFIGS
+                                  if not name.startswith(("honest-", "poisoned-")) and name != "public-noisy"}
     step = {name: float(np.linalg.norm(f - initial)) for name, f in final.items()}
     assert step["builtin"] > 0
     # Flower's FedAvg on the validated updates is the built-in streaming weighted mean
@@ -189,3 +210,33 @@ def test_a_sign_flipping_vehicle_degrades_fedavg_but_not_a_trimmed_mean_or_krum(
     # Krum (f = 1) never picks the far-away attacker, whose presence leaves the honest updates' scores unchanged:
     # the attacked run is the honest run
     np.testing.assert_allclose(_final(runs["poisoned-krum"]), _final(runs["honest-krum"]), rtol=0, atol=1e-6)
+
+
+def test_public_bounds_and_noisy_reports_are_what_the_clients_computed_and_spent(runs: dict[str, Path],
+                                                                                   monkeypatch) -> None:
+    """norm = "public", report-epsilon = 0.5: κ̄_c in the log is each client's public-bound κ plus its seeded noise
+    (the run seed: no secret), ε adds up by basic composition, and FLTP-DR selects on the noisy values."""
+    log = read_log(runs["public-noisy"] / "rounds.mcap")
+    assert not log["/fl/round/failures"] and log["/fl/run"][0]["config"]["norm"] == "public"
+    monkeypatch.setenv("FLTP_DATA_HOME", str(runs["public-noisy"].parents[1] / "data"))
+    cfg = RunConfig.from_flower({**SERVER, **CONFIGS["public-noisy"]})
+    noise = RP.report_noise(cfg.report_epsilon, cfg.loss_clip)
+    asked = RP.query_bytes([(P.FEATURE_MIN, RP.PUBLIC_NORM.fmin.tobytes()),
+                            (P.FEATURE_MAX, RP.PUBLIC_NORM.fmax.tobytes()),
+                            (P.SCALE, np.float64(RP.PUBLIC_NORM.s).tobytes())])
+    kappa = {c["id"]: c["kappa_mean"] for c in log["/fl/clients"][0]["clients"]}
+    assert sorted(kappa) == [0, 1, 2, 3]
+    for c, logged in kappa.items():
+        features = load_client_data({"partition-id": c, "num-partitions": 4}, cfg).features
+        clean = float(complexity(RP.public_features(features), RP.PUBLIC_NORM).mean())
+        assert logged == pytest.approx(RP.noisy_kappa(clean, noise, cfg.seed, c, asked), abs=1e-12)
+    privacy = {m["round"]: m for m in log["/fl/round/report-privacy"]}
+    assert sorted(privacy) == [0, 1] and privacy[0]["epsilon_total"] == pytest.approx(EPS)
+    assert privacy[1]["loss_reports_now"] == [0, 1, 2, 3]
+    assert {c["id"]: c["epsilon"] for c in privacy[1]["clients"]} == pytest.approx(dict.fromkeys(range(4), 2 * EPS))
+    assert privacy[1]["loss_range"] == [0.0, 8.0] and privacy[1]["kappa_range"] == [0.0, 9.0]
+    loss = {v["id"]: v["loss"] for v in log["/fl/round/candidates"][0]["values"] if "loss" in v}
+    top = max(kappa, key=lambda c: (kappa[c], -c))
+    rest = sorted((c for c in loss if c != top), key=lambda c: (-loss[c], c))[:2]
+    rules = {x["id"]: x["rule"] for x in log["/fl/round/selection"][0]["rules"]}
+    assert rules == {top: "top-complexity", rest[0]: "top-loss", rest[1]: "top-loss"}
