@@ -34,7 +34,8 @@ def test_the_plain_fltp_and_fltp_dr_cells_are_one_run_each_across_studies() -> N
                 if not cell.central:
                     keys.setdefault(cell.key(1), []).append(f"{study.name}/{cell.name}")
     shared = sorted(sorted(v) for v in keys.values() if len(v) > 1)
-    assert shared == [["beyond/fltp-dr", "f1/f1-0.3", "nu/nu-1"],
+    # composition's FedAvg cell is FLTP-DR with nu = 1 at the defaults: the same run as these
+    assert shared == [["beyond/fltp-dr", "composition/fedavg", "f1/f1-0.3", "nu/nu-1"],
                       ["beyond/random", "complexity-grid/train-mixed", "fl-vs-local/fltp"]]
 
 
