@@ -30,6 +30,7 @@ from fltp_flower.report_privacy import (
     query_bytes,
     report_noise,
 )
+from fltp_flower.strategies.aggregate import float_arrays
 from fltp_flower.training import TrainConfig, default_device, evaluate, selection_values, train_local
 
 ray_future_accelerator_default()  # before Flower's ray.init in this (driver) process: no Ray FutureWarning
@@ -58,7 +59,7 @@ def _reply(msg: Message, metrics: dict[str, int | float | list[float]], **record
 def clip_update(trained: dict[str, np.ndarray], sent: dict[str, np.ndarray], clipping_norm: float) -> None:
     """Clip, in place, the update `trained - sent` of the floating-point tensors to L2 norm `clipping_norm`
     (over all of them together); integer buffers are left as trained."""
-    keys = [k for k, v in trained.items() if np.issubdtype(v.dtype, np.floating)]
+    keys = float_arrays(trained)
     new = [np.array(trained[k]) for k in keys]
     compute_clip_model_update(new, [np.asarray(sent[k], dtype=trained[k].dtype) for k in keys], clipping_norm)
     trained.update(zip(keys, new, strict=True))

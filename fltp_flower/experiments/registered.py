@@ -13,6 +13,16 @@ import numpy as np
 from scipy import stats
 
 
+def paired_interval(diff: np.ndarray, level: float = 0.95) -> tuple[float, float, float]:
+    """(mean, low, high) of paired differences with a t interval; low = high = nan for fewer than 2 pairs."""
+    n = diff.shape[0]
+    mean = float(diff.mean()) if n else float("nan")
+    if n < 2:
+        return mean, float("nan"), float("nan")
+    half = float(stats.t.ppf(0.5 + level / 2, n - 1) * diff.std(ddof=1) / math.sqrt(n))
+    return mean, mean - half, mean + half
+
+
 def paired_t(diff: Sequence[float]) -> tuple[float, float]:
     """(t, two-sided p) of the paired differences (n,) against 0; nan for fewer than 2 or zero spread."""
     d = np.asarray(diff, dtype=float)
@@ -62,9 +72,8 @@ def verdict(diff: Sequence[float], p_holm: float, margin: float, level: float = 
     *reversed* (p < level, positive), *equivalent within the margin* (TOST p < level), else *inconclusive*,
     naming the interval's width and the margin."""
     d = np.asarray(diff, dtype=float)
-    mean = float(d.mean()) if d.size else float("nan")
-    half = (float(stats.t.ppf(1 - level / 2, d.size - 1) * d.std(ddof=1) / math.sqrt(d.size))
-            if d.size >= 2 else float("nan"))
+    mean, low, high = paired_interval(d, 1 - level)
+    half = (high - low) / 2
     p_tost = tost(d, margin)
     if p_holm < level:
         label = "holds" if mean < 0 else "reversed"
@@ -72,7 +81,7 @@ def verdict(diff: Sequence[float], p_holm: float, margin: float, level: float = 
         label = "equivalent within the margin"
     else:
         label = f"inconclusive (the interval is {2 * half:.2f} m wide, the margin ±{margin:.2f} m)"
-    return Verdict(label, mean, mean - half, mean + half, p_holm, p_tost)
+    return Verdict(label, mean, low, high, p_holm, p_tost)
 
 
 def power(n: int, effect: float, sd: float, level: float) -> float:

@@ -14,12 +14,12 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
-from scipy import stats
 
 from fltp_flower.data.files import atomic_write_text
 from fltp_flower.experiments.diagnostics import overlap_table, spread_table
 from fltp_flower.experiments.jobs import Job, jobs
 from fltp_flower.experiments.paper import PaperRow, paper_rows
+from fltp_flower.experiments.registered import paired_interval
 from fltp_flower.experiments.studies import Study
 from fltp_flower.experiments.tables import per_seed_table
 
@@ -73,16 +73,6 @@ def final_rows(results: pd.DataFrame) -> pd.DataFrame:
         return results
     last = results.groupby(["cell", "seed"])["round"].transform("max")
     return results[results["round"] == last].reset_index(drop=True)
-
-
-def paired_interval(diff: np.ndarray, level: float = 0.95) -> tuple[float, float, float]:
-    """(mean, low, high) of paired differences with a t interval; low = high = nan for fewer than 2 pairs."""
-    n = diff.shape[0]
-    mean = float(diff.mean()) if n else float("nan")
-    if n < 2:
-        return mean, float("nan"), float("nan")
-    half = float(stats.t.ppf(0.5 + level / 2, n - 1) * diff.std(ddof=1) / math.sqrt(n))
-    return mean, mean - half, mean + half
 
 
 def beats_cv(rows: pd.DataFrame) -> pd.Series:
