@@ -134,7 +134,10 @@ class Worker:
                     push_message(client, reply, context)
             except Exception as ex:  # noqa: BLE001
                 log(ERROR, "Failed to push reply message", exc_info=ex)
-            push_task_output(client=client, context=context, sub_status=sub_status, details=details)
+            try:  # a failed push ends this task (the server records no reply), not the warm process
+                push_task_output(client=client, context=context, sub_status=sub_status, details=details)
+            except Exception as ex:  # noqa: BLE001
+                log(ERROR, "Failed to push the task's output", exc_info=ex)
             heartbeat.stop()
             client.close()
             t.append(time.perf_counter())
@@ -175,7 +178,12 @@ def main(argv: list[str] | None = None) -> None:
     acquire = _client(args.runtime_api_address, None)
     log(DEBUG, "[warm-clientapp] polling %s every %.3f s", args.runtime_api_address, args.poll_interval)
     while True:
-        res = acquire.AcquireTask(AcquireTaskRequest(supported_task_types=[TaskType.CLIENT_APP.value]))
+        try:
+            res = acquire.AcquireTask(AcquireTaskRequest(supported_task_types=[TaskType.CLIENT_APP.value]))
+        except Exception as ex:  # noqa: BLE001 - a busy SuperNode; if it is gone, the parent monitor ends us
+            log(ERROR, "[warm-clientapp] polling the Runtime API failed (%s); trying again in 1 s", ex)
+            time.sleep(1.0)
+            continue
         if res.HasField("task") and res.token:
             key = f"{res.task.run_id}:{res.task.fab_hash}"
             if serving is not None and key != serving:

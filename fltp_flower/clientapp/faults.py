@@ -34,6 +34,7 @@ from flwr.app import Context, Message, MetricRecord
 
 from fltp_flower import protocol as P
 from fltp_flower import wire
+from fltp_flower.strategies.aggregate import float_arrays
 
 FAULTS = ("raise", "nan-weights", "inf-weights", "nan-loss", "missing-keys", "extra-keys", "bad-shape",
           "bad-dtype", "huge-update", "slow", "huge-feature-max", "nan-features", "inverted-features",
@@ -168,7 +169,7 @@ def _server_round(msg: Message) -> int:
 
 
 def _first_float_key(arrays: Mapping[str, np.ndarray]) -> str:
-    return next(k for k, v in arrays.items() if np.issubdtype(v.dtype, np.floating) and v.size > 0)
+    return next(k for k in float_arrays(arrays) if arrays[k].size > 0)
 
 
 def corrupt_arrays(arrays: dict[str, np.ndarray], fault: str) -> dict[str, np.ndarray]:
@@ -186,7 +187,8 @@ def corrupt_arrays(arrays: dict[str, np.ndarray], fault: str) -> dict[str, np.nd
     elif fault == "bad-dtype":
         out[key] = out[key].astype(np.int32)
     elif fault == "huge-update":
-        out = {k: v * HUGE_FACTOR if np.issubdtype(v.dtype, np.floating) else v for k, v in out.items()}
+        floats = set(float_arrays(out))
+        out = {k: v * HUGE_FACTOR if k in floats else v for k, v in out.items()}
     else:
         raise ValueError(f"{fault!r} is not a weight fault")
     return out
@@ -201,8 +203,9 @@ def poison_arrays(trained: Mapping[str, np.ndarray], sent: Mapping[str, np.ndarr
     if set(trained) != set(sent):
         raise ValueError(f"{fault}: trained and global weights have different tensors")
     out: dict[str, np.ndarray] = {}
+    floats = set(float_arrays(trained))
     for key, t in trained.items():
-        if not np.issubdtype(t.dtype, np.floating):
+        if key not in floats:
             out[key] = np.array(t, copy=True)
             continue
         g = np.asarray(sent[key], dtype=np.float64)

@@ -147,8 +147,11 @@ def privacy_spent(strategy: Strategy | None) -> dict[str, float | int] | None:
             "releases": int(wrapper.accountant.num_releases)}
 
 
-def describe(strategy: Strategy) -> dict[str, Any]:
-    """What the round log records of an aggregator: its class, its scalar parameters, and the DP settings."""
+def describe(strategy: Strategy | None) -> dict[str, Any]:
+    """What the round log records of an aggregator: its class, its scalar parameters, and the DP settings
+    (None: the built-in streaming FedAvg)."""
+    if strategy is None:
+        return {"aggregator": "FedAvg (built-in, streaming)", "params": {}, "dp": "none"}
     agg = inner(strategy)
     params = {k: v for k, v in vars(agg).items() if isinstance(v, int | float | str | bool) and not k.startswith("_")
               and k not in ("fraction_train", "fraction_evaluate", "min_train_nodes", "min_evaluate_nodes",

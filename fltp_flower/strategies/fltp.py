@@ -350,8 +350,7 @@ class FLTPStrategy(Registration, FedAvg):
         result = Result()
         arrays = initial_arrays
         if self.start_round == 1:
-            described = (A.describe(self.aggregator) if self.aggregator is not None else
-                         {"aggregator": "FedAvg (built-in, streaming)", "params": {}, "dp": "none"})
+            described = A.describe(self.aggregator)
             if described["dp"] != "none":
                 described["noise_source"] = "secret" if self.dp_secret_noise else "run seed"
             self._record("/fl/aggregation", {"weighting": self.aggregation, **described})

@@ -11,7 +11,7 @@ import time
 
 import pytest
 import torch
-from conftest import Loopback
+from conftest import WARM_TASK, Loopback
 
 from fltp_flower.recording.mcap_log import read_log
 
@@ -39,6 +39,7 @@ class Killer:
     def __init__(self, loopback: Loopback) -> None:
         self.loopback = loopback
         self.killed_at: float | None = None
+        self.log_chars_at_kill = 0  # sn1's log up to the kill: the tasks its processes ran before it
         self.restarted = threading.Event()
         self.error: BaseException | None = None
         self.thread = threading.Thread(target=self._run, daemon=True)
@@ -52,6 +53,7 @@ class Killer:
                     time.sleep(1.0)  # its ClientApp is now training or holding its reply
                     self.loopback.kill("sn1")
                     self.killed_at = time.monotonic()
+                    self.log_chars_at_kill = len(log.read_text(errors="replace"))
                     break
                 time.sleep(0.5)
             if self.killed_at is None or self.stop.wait(RESTART_AFTER_S):
@@ -102,10 +104,13 @@ def test_faults_are_recorded_and_the_run_goes_on(loopback: Loopback) -> None:
     final = torch.load(out / "final_model.pt")
     assert all(torch.isfinite(v).all() for v in final.values() if v.is_floating_point())
     # warm ClientApp processes: the raising node's one process served all its messages (a raising ClientApp
-    # is an error reply, not a dead process); the killed node's came back as a new process after the restart
-    def pids(name: str) -> list[int]:
-        return [pid for pid, _, _ in loopback.warm_tasks(name)]
-    assert len(pids("sn2")) >= 5 and len(set(pids("sn2"))) == 1, pids("sn2")
-    assert len(set(pids("sn1"))) == 2, pids("sn1")
+    # is an error reply, not a dead process); after the kill and restart, the killed node's tasks ran in a new
+    # process (none of those before the kill: a killed vehicle keeps nothing warm)
+    sn2 = [pid for pid, _, _ in loopback.warm_tasks("sn2")]
+    assert len(sn2) >= 5 and len(set(sn2)) == 1, sn2
+    sn1_log = (loopback.work / "logs" / "sn1.log").read_text(errors="replace")
+    before = {int(pid) for pid, _, _ in WARM_TASK.findall(sn1_log[:killer.log_chars_at_kill])}
+    after = {int(pid) for pid, _, _ in WARM_TASK.findall(sn1_log[killer.log_chars_at_kill:])}
+    assert before and after and not before & after, (before, after)
     evals = {m["round"]: m["metrics"] for m in log["/fl/round/eval"]}
     assert sorted(evals) == [0, 1, 2, 3] and all(math.isfinite(evals[r]["minFDE"]) for r in evals)
