@@ -68,7 +68,8 @@ class RunData:
     train: round, id, loss, num_examples, duration_s.  selection: round, id, rule.
     clients: id, num_examples, kappa_mean, city.  config: the /fl/run config (kebab-case keys).
     timing: one row per round with a timing record: round, queries (clients asked for values that round),
-    and each logged phase in seconds ("query_s", "train_s", ...; NaN where a round did not log it)."""
+    and each logged phase in seconds ("query_s", "train_s", ...; NaN where a round did not log it).
+    privacy: round, epsilon, delta: the DP accountant's cumulative ε at δ after each round (empty without DP)."""
 
     name: str
     paths: RunPaths
@@ -80,6 +81,7 @@ class RunData:
     selection: pd.DataFrame
     clients: pd.DataFrame
     timing: pd.DataFrame
+    privacy: pd.DataFrame
 
     @property
     def strategy(self) -> str:
@@ -153,6 +155,8 @@ def load_run(run: str | Path) -> RunData:
          **{k: float(v) for k, v in m.items() if k != "round"}}
         for m in log.get("/fl/round/timing", [])
     ]
+    privacy = [{"round": int(m["round"]), "epsilon": float(m["epsilon"]), "delta": float(m["delta"])}
+               for m in log.get("/fl/round/update-privacy", [])]
     eval_df = (
         (pd.DataFrame(evals) if evals else _frame([], ["round"]))
         .drop_duplicates("round", keep="last")
@@ -171,6 +175,8 @@ def load_run(run: str | Path) -> RunData:
         _frame(sorted(clients.values(), key=lambda c: c["id"]), ["id", "num_examples", "kappa_mean", "city"]),
         (pd.DataFrame(timing) if timing else _frame([], ["round", "queries"]))
         .drop_duplicates("round", keep="last").sort_values("round").reset_index(drop=True),
+        _frame(privacy, ["round", "epsilon", "delta"]).drop_duplicates("round", keep="last").sort_values("round")
+        .reset_index(drop=True),
     )
 
 

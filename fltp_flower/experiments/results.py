@@ -267,6 +267,25 @@ def _cost_section(timings: list[tuple[str, int, pd.DataFrame]], order: list[str]
             "", _markdown(table), ""]
 
 
+def run_privacy(privacy: pd.DataFrame) -> dict[str, float]:
+    """One DP run's privacy spent, from `RunData.privacy`: rounds accounted, ε at δ after the last of them, and
+    δ. NaN without records (no DP, or an aggregator without an accountant)."""
+    if privacy.empty:
+        return dict.fromkeys(["accounted rounds", "ε", "δ"], float("nan"))
+    last = privacy.sort_values("round").iloc[-1]
+    return {"accounted rounds": float(len(privacy)), "ε": float(last["epsilon"]), "δ": float(last["delta"])}
+
+
+def privacy_section(privacy: list[tuple[str, int, pd.DataFrame]], order: list[str]) -> list[str]:
+    runs = [r for r in privacy if not r[2].empty]
+    if not runs:
+        return []
+    table = per_seed_table(runs, order, run_privacy, {"ε": 2, "δ": 6})
+    return [("Privacy of the updates, per seed (DP cells; `/fl/round/update-privacy`): Flower's RDP accountant's "
+             "cumulative ε at δ after the last round, without amplification by sampling (the selected clients are "
+             "not a uniform sample: docs/threat-model.md §5)."), "", _markdown(table), ""]
+
+
 def run_corpus(clients: pd.DataFrame) -> dict[str, float]:
     """What one run trained on, from `RunData.clients` (id, num_examples, kappa_mean): clients, training
     scenes (sum of K_c) and their mean complexity (the K_c-weighted mean of κ̄_c). NaN without client records."""
@@ -457,6 +476,7 @@ def write_report(study: Study, size: str, seeds: list[int] | None, root: Path) -
         *_pairs_section(study, final),
         *_corpus_section([(j.cell.name, j.seed, loaded[j.log].clients) for j in federated], order),
         *_cost_section([(j.cell.name, j.seed, loaded[j.log].timing) for j in federated], order),
+        *privacy_section([(j.cell.name, j.seed, loaded[j.log].privacy) for j in federated], order),
         *_selection_section([(j.cell.name, j.seed, loaded[j.log].selection) for j in federated], order),
         *_paper_section(study, size, final, order),
         "Figures: " + ", ".join(f"[{f}]({f})" for f in figures), "",

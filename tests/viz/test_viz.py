@@ -22,7 +22,15 @@ from viz_fake_runs import (
     write_run,
 )
 
-from fltp_flower.experiments.results import corpus_table, cost_table, run_corpus, run_cost
+from fltp_flower.experiments.results import (
+    corpus_table,
+    cost_table,
+    privacy_section,
+    run_corpus,
+    run_cost,
+    run_privacy,
+)
+from fltp_flower.recording.mcap_log import RoundLog
 from viz.cli import viz_app
 from viz.curves import curves_figure, seed_summary
 from viz.load import group_labels, load_run, read_rrd, run_paths, run_setting
@@ -83,6 +91,24 @@ def test_cost_table_sums_rounds_after_the_first_per_seed(runs: list[Path]) -> No
     no_timing = loaded[0].timing.iloc[0:0]  # a log written before the timing topic existed
     old = cost_table([("fltp-dr", 0, no_timing), ("fltp-dr", 1, loaded[1].timing)], ["fltp-dr"]).iloc[0]
     assert old["rounds"] == f"n/a / {ROUNDS}" and old["client queries"].startswith("n/a / ")
+
+
+def test_privacy_table_gives_each_dp_runs_last_epsilon(runs: list[Path], tmp_path: Path) -> None:
+    folder = tmp_path / "dp-run"
+    folder.mkdir()
+    spent = {1: 0.8, 2: 1.3, 3: 1.7}  # cumulative ε per round; written out of order, the last round counts
+    with RoundLog(folder / "rounds.mcap", metadata={"strategy": "fltp-dr", "seed": 4}) as log:
+        log.log("/fl/run", {"config": {"strategy": "fltp-dr", "seed": 4}, "versions": {}, "seed": 4})
+        for rnd in (2, 3, 1):
+            log.log("/fl/round/update-privacy", {"round": rnd, "epsilon": spent[rnd], "delta": 1e-5, "releases": rnd})
+    dp = load_run(folder)
+    assert list(dp.privacy["round"]) == [1, 2, 3] and list(dp.privacy["epsilon"]) == [0.8, 1.3, 1.7]
+    assert run_privacy(dp.privacy) == {"accounted rounds": 3.0, "ε": 1.7, "δ": 1e-5}
+    plain = load_run(runs[0])  # no DP: no records, no section
+    assert plain.privacy.empty and np.isnan(run_privacy(plain.privacy)["ε"])
+    assert privacy_section([("fedavg", 0, plain.privacy)], ["fedavg"]) == []
+    section = "\n".join(privacy_section([("fedavg", 0, plain.privacy), ("dp", 4, dp.privacy)], ["fedavg", "dp"]))
+    assert "| dp | 4 | 3 | 1.70 | 0.000010 |" in section and "| fedavg |" not in section
 
 
 def test_corpus_table_gives_each_seeds_clients_scenes_and_scene_weighted_kappa(runs: list[Path]) -> None:
