@@ -195,10 +195,14 @@ def _composition(size: str) -> list[tuple[str, dict[str, Any]]]:
     """FLTP-DR (nu = 1 of k1 = 3) over Flower's aggregators, DP and a poisoning vehicle (issue 27). Parameters
     fixed a priori, not tuned: FedProx mu = 0.01 and FedAdam eta = 0.01, tau = 1e-3 (the middle of their papers'
     grids); a trimmed mean that drops 1 of 3 at each end (the median); DP clip norm 1 with noise multipliers
-    0.01 and 0.1; client 0 returns its update sign-flipped in every round it is selected."""
+    0.01 and 0.1. The poisoning vehicle returns its update sign-flipped in every round it is selected; it is the
+    vehicle FLTP-DR's complexity rule (nu = 1, kappa-bar is static) trains in every round, the top kappa-bar of the
+    seed's partition, fixed before any training: client 7 for seed 1, client 5 for seed 2 (the registration of
+    `fedavg`'s runs, `/fl/round/selection` rule "top-complexity"). Each is in no top-loss pick of the other seed's
+    honest run. (Client 0, the first choice, is never selected at this size, so it would poison nothing.)"""
     dr = {"strategy": "fltp-dr", "nu": 1}
     trimmed = {"aggregator": "fedtrimmedavg", "aggregator-args": "beta=0.34"}
-    poison = {"attack": "sign-flip", "attack-clients": "0", "attack-scale": 1.0}
+    poison = {"attack": "sign-flip", "attack-clients": "5,7", "attack-scale": 1.0}
     return [("fedavg", dr),
             ("fedprox", {**dr, "aggregator": "fedprox", "aggregator-args": "proximal_mu=0.01"}),
             ("fedadam", {**dr, "aggregator": "fedadam", "aggregator-args": "eta=0.01,tau=0.001"}),
