@@ -1,4 +1,4 @@
-"""`fltp experiment list | run STUDY | report STUDY` (--size small|paper, --seeds 1,2,3, --root DIR; run: --cells)."""
+"""`fltp experiment list | run STUDY | report STUDY | power STUDY | verdicts` (--size, --seeds 1,2,3, --root DIR; run: --cells)."""
 
 from __future__ import annotations
 
@@ -130,5 +130,24 @@ def report_cmd(study: str, size: str = "small", seeds: str | None = SEEDS_OPTION
     try:
         typer.echo(str(write_report(_study(study, size), size, _seeds(seeds), root)))
     except FileNotFoundError as exc:
+        typer.echo(str(exc), err=True)
+        raise typer.Exit(2) from None
+
+
+@experiment_app.command("verdicts")
+def verdicts_cmd(size: str = "fleet", root: Path = ROOT_OPTION,
+                 write: Path | None = typer.Option(None, help="rebuild the verdict block of this markdown file "
+                                                   "(docs/results.md) instead of printing it")) -> None:
+    """The verdict table (claim | paper | small | registered size | verdict) from the committed round logs:
+    study `decisive`'s registered comparisons, `selection` at small beside them (docs/preregistration.md)."""
+    from fltp_flower.experiments.verdicts import markdown, verdict_table, write_verdicts
+
+    try:
+        if write is None:
+            typer.echo(markdown(verdict_table(root, size), f"fltp experiment verdicts --size {size}"))
+        else:
+            write_verdicts(root, write, size)
+            typer.echo(str(write))
+    except (ValueError, FileNotFoundError) as exc:
         typer.echo(str(exc), err=True)
         raise typer.Exit(2) from None
