@@ -141,7 +141,7 @@ def _stratum_section(study: Study, final: pd.DataFrame, order: list[str]) -> lis
         return []
     intro = ("Per validation stratum (Easy / Moderate / Hard thirds of the validation set): final minADE / minFDE "
              "(m), mean over seeds.")
-    return [intro, "", _markdown(table), ""]
+    return [intro, "", markdown_table(table), ""]
 
 
 def round_table(results: pd.DataFrame, reference_of: Callable[[str], str], order: list[str]) -> pd.DataFrame:
@@ -184,7 +184,7 @@ def _round_section(study: Study, results: pd.DataFrame, order: list[str]) -> lis
     return [("Every evaluated round (a claim on convergence): mean over seeds and the paired difference to the "
              "reference cell at that round (95 % paired t, `*` where it excludes 0); then each seed's first "
              "evaluated round whose model beats constant velocity on both minADE and minFDE."), "",
-            _markdown(table), "", _markdown(first_round_beating_cv(results, order)), ""]
+            markdown_table(table), "", markdown_table(first_round_beating_cv(results, order)), ""]
 
 
 def paired_runs(final: pd.DataFrame, cell: str, other: str) -> tuple[pd.DataFrame, pd.DataFrame]:
@@ -264,7 +264,7 @@ def _cost_section(timings: list[tuple[str, int, pd.DataFrame]], order: list[str]
     return [("What each run cost, per seed (rounds ≥ 1 of the round logs' `/fl/round/timing` and "
              "`/fl/round/candidates`): client value queries (loss / NLL / AU asks) and wall-clock seconds by phase "
              "as the server saw them. Times depend on what else ran on the machine at the time; queries do not."),
-            "", _markdown(table), ""]
+            "", markdown_table(table), ""]
 
 
 def run_privacy(privacy: pd.DataFrame) -> dict[str, float]:
@@ -283,7 +283,7 @@ def privacy_section(privacy: list[tuple[str, int, pd.DataFrame]], order: list[st
     table = per_seed_table(runs, order, run_privacy, {"ε": 2, "δ": 6})
     return [("Privacy of the updates, per seed (DP cells; `/fl/round/update-privacy`): Flower's RDP accountant's "
              "cumulative ε at δ after the last round, without amplification by sampling (the selected clients are "
-             "not a uniform sample: docs/threat-model.md §5)."), "", _markdown(table), ""]
+             "not a uniform sample: docs/threat-model.md §5)."), "", markdown_table(table), ""]
 
 
 def run_corpus(clients: pd.DataFrame) -> dict[str, float]:
@@ -309,7 +309,7 @@ def _corpus_section(corpora: list[tuple[str, int, pd.DataFrame]], order: list[st
     return [("What each run trained on, per seed (the federation's data: every client in the round log's "
              "`/fl/clients`, selected or not): the clients, their training scenes (sum of K_c) and the scenes' mean "
              "complexity (K_c-weighted mean of κ̄_c). Cells that differ here differ in more than the setting they "
-             "name."), "", _markdown(table), ""]
+             "name."), "", markdown_table(table), ""]
 
 
 def _selection_section(runs: list[tuple[str, int, pd.DataFrame]], order: list[str]) -> list[str]:
@@ -318,15 +318,16 @@ def _selection_section(runs: list[tuple[str, int, pd.DataFrame]], order: list[st
     if spread.empty:
         return []
     lines = [("Whom each run trained, per seed (rounds ≥ 1 of `/fl/round/selection`): the distinct clients trained "
-              "and the largest share of rounds one client trained in."), "", _markdown(spread), ""]
+              "and the largest share of rounds one client trained in."), "", markdown_table(spread), ""]
     if not overlap.empty:
         lines += [("How much two cells of the same group train the same vehicles: per seed, the mean over rounds of "
                    "the Jaccard index |A ∩ B| / |A ∪ B| of their selected sets (1 = the same clients every round)."),
-                  "", _markdown(overlap), ""]
+                  "", markdown_table(overlap), ""]
     return lines
 
 
-def _markdown(df: pd.DataFrame) -> str:
+def markdown_table(df: pd.DataFrame) -> str:
+    """The table as markdown (NaN as an empty cell)."""
     cols = list(df.columns)
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     lines += ["| " + " | ".join(str(v) if not (isinstance(v, float) and math.isnan(v)) else "" for v in r) + " |"
@@ -375,7 +376,7 @@ def _paper_section(study: Study, size: str, final: pd.DataFrame, order: list[str
     sources = "; ".join(sorted({rows[c].table for c in table["cell"]}))
     return [(f"Beside the paper ({sources}). Its numbers come from real Argoverse, 100 clients and up to 250 rounds, "
              f"so compare the change relative to the reference cell (`{study.reference}` of the same group; here: "
-             "the change of the means over the seeds both cells have), not the values:"), "", _markdown(table), ""]
+             "the change of the means over the seeds both cells have), not the values:"), "", markdown_table(table), ""]
 
 
 def _contender_section(study: Study, final: pd.DataFrame, order: list[str]) -> list[str]:
@@ -385,7 +386,7 @@ def _contender_section(study: Study, final: pd.DataFrame, order: list[str]) -> l
         return []
     return [(f"`{study.contender}` against each other method of its group (paired over the seeds both have; "
             "95 % paired-t interval, `*` where it excludes 0; no correction for the number of comparisons):"), "",
-            _markdown(table), ""]
+            markdown_table(table), ""]
 
 
 def _pairs_section(study: Study, final: pd.DataFrame) -> list[str]:
@@ -394,7 +395,7 @@ def _pairs_section(study: Study, final: pd.DataFrame) -> list[str]:
     if table.empty:
         return []
     return [("The study's own paired comparisons (cell − against, over the seeds both have; 95 % paired-t "
-             "interval, `*` where it excludes 0):"), "", _markdown(table), ""]
+             "interval, `*` where it excludes 0):"), "", markdown_table(table), ""]
 
 
 def registered_diffs(study: Study, final: pd.DataFrame) -> dict[str, list[float]]:
@@ -428,7 +429,7 @@ def _registered_section(study: Study, final: pd.DataFrame) -> list[str]:
     return [(f"The registered test (docs/preregistration.md): {reg.OUTCOME} at the final round, paired t over "
              f"the seeds both cells have, Holm's correction over these {len(diffs)} comparisons, TOST with margin "
              f"±{reg.MARGIN_M:.2f} m; lower is better, so *holds* means the contender is better:"), "",
-            _markdown(table), ""]
+            markdown_table(table), ""]
 
 
 def write_report(study: Study, size: str, seeds: list[int] | None, root: Path) -> Path:
@@ -471,7 +472,7 @@ def write_report(study: Study, size: str, seeds: list[int] | None, root: Path) -
          f"difference to the reference cell (`{study.reference}` of the same group; same seed: same partition "
          "and initial model) with a 95 % paired-t interval, `*` where it excludes 0. CV = constant velocity on "
          "the same validation scenes."), "",
-        _markdown(table), "", *_registered_section(study, final), *_stratum_section(study, final, order), *_round_section(study, results, order),
+        markdown_table(table), "", *_registered_section(study, final), *_stratum_section(study, final, order), *_round_section(study, results, order),
         *_contender_section(study, final, order),
         *_pairs_section(study, final),
         *_corpus_section([(j.cell.name, j.seed, loaded[j.log].clients) for j in federated], order),

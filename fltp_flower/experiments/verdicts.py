@@ -16,7 +16,7 @@ import pandas as pd
 from fltp_flower.data.files import atomic_write_text
 from fltp_flower.experiments import registered as reg
 from fltp_flower.experiments.paper import paper_rows
-from fltp_flower.experiments.results import delta_text, final_results, paired_runs
+from fltp_flower.experiments.results import delta_text, final_results, markdown_table, paired_runs
 from fltp_flower.experiments.studies import PILOT_SEEDS, STUDIES
 
 NAMES = {"fltp-dr": "FLTP-DR", "high-loss": "High Loss", "random": "Random"}
@@ -73,10 +73,7 @@ def verdict_table(root: Path, size: str = "fleet") -> pd.DataFrame:
 
 def markdown(table: pd.DataFrame, command: str) -> str:
     """The table as a markdown block with a line naming the command that rebuilt it."""
-    head = "| " + " | ".join(table.columns) + " |"
-    rule = "|" + "---|" * len(table.columns)
-    body = ["| " + " | ".join(str(v) for v in row) + " |" for row in table.itertuples(index=False)]
-    return "\n".join([head, rule, *body, "", f"Rebuilt by `{command}` from the committed round logs."])
+    return "\n".join([markdown_table(table), "", f"Rebuilt by `{command}` from the committed round logs."])
 
 
 def replace_block(text: str, block: str, where: str) -> str:
