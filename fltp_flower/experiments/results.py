@@ -398,15 +398,19 @@ def _pairs_section(study: Study, final: pd.DataFrame) -> list[str]:
              "interval, `*` where it excludes 0):"), "", markdown_table(table), ""]
 
 
-def registered_diffs(study: Study, final: pd.DataFrame) -> dict[str, list[float]]:
-    """{"contender − reference": per-seed differences of the registered outcome} over `Study.registered`."""
+def outcome_diffs(final: pd.DataFrame, cell: str, other: str) -> np.ndarray:
+    """(seeds,) the registered outcome of `cell` − `other` over the seeds both have (none for an empty `final`)."""
     from fltp_flower.experiments.registered import OUTCOME
 
-    diffs = {}
-    for cell, other in study.registered:
-        a, b = paired_runs(final, cell, other)
-        diffs[f"{cell} − {other}"] = (a[OUTCOME] - b[OUTCOME]).to_list()
-    return diffs
+    if final.empty:
+        return np.zeros(0)
+    a, b = paired_runs(final, cell, other)
+    return (a[OUTCOME] - b[OUTCOME]).to_numpy()
+
+
+def registered_diffs(study: Study, final: pd.DataFrame) -> dict[str, list[float]]:
+    """{"contender − reference": per-seed differences of the registered outcome} over `Study.registered`."""
+    return {f"{cell} − {other}": outcome_diffs(final, cell, other).tolist() for cell, other in study.registered}
 
 
 def final_results(study: Study, size: str, seeds: list[int] | None, root: Path) -> pd.DataFrame:

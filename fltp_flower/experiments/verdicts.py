@@ -10,13 +10,12 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
 
 from fltp_flower.data.files import atomic_write_text
 from fltp_flower.experiments import registered as reg
 from fltp_flower.experiments.paper import paper_rows
-from fltp_flower.experiments.results import delta_text, final_results, markdown_table, paired_runs
+from fltp_flower.experiments.results import delta_text, final_results, markdown_table, outcome_diffs
 from fltp_flower.experiments.studies import PILOT_SEEDS, STUDIES
 
 NAMES = {"fltp-dr": "FLTP-DR", "high-loss": "High Loss", "random": "Random"}
@@ -25,17 +24,10 @@ BEGIN, END = "<!-- verdicts: begin -->", "<!-- verdicts: end -->"  # the block o
 
 
 def _paper(contender: str, reference: str) -> str:
-    """The paper's difference (its selection table at α = 0.1, HPNet) as "−0.400 m (−31 %)"."""
+    """The paper's difference (its selection table at α = 0.1, HPNet) as "-0.400 m (-31%)"."""
     rows = paper_rows("selection", "small")
     a, b = (getattr(rows[f"{c}/{SMALL_GROUP}"], reg.OUTCOME) for c in (contender, reference))
     return f"{a - b:+.3f} m ({(a - b) / b:+.0%})"
-
-
-def _diffs(final: pd.DataFrame, cell: str, other: str) -> np.ndarray:
-    if final.empty:
-        return np.zeros(0)
-    a, b = paired_runs(final, cell, other)
-    return (a[reg.OUTCOME] - b[reg.OUTCOME]).to_numpy()
 
 
 def verdict_rows(family: Sequence[tuple[str, str]], small: pd.DataFrame, fleet: pd.DataFrame,
@@ -44,7 +36,7 @@ def verdict_rows(family: Sequence[tuple[str, str]], small: pd.DataFrame, fleet: 
     registered size's paired difference "mean [95 % interval]" with their seeds, and the registered verdict
     (Holm over the comparisons that have runs; "not run" where the registered size has none).
     small, fleet: final-round rows (cell, seed, minFDE, ...) of `selection` at small and `decisive` at fleet."""
-    diffs = {(c, r): _diffs(fleet, c, r) for c, r in family}
+    diffs = {(c, r): outcome_diffs(fleet, c, r) for c, r in family}
     ran = {k: d for k, d in diffs.items() if d.size}
     verdicts = {}
     if ran:
@@ -52,7 +44,7 @@ def verdict_rows(family: Sequence[tuple[str, str]], small: pd.DataFrame, fleet: 
         verdicts = {k: row["verdict"] for k, row in zip(ran, rows, strict=True)}
     out = []
     for c, r in family:
-        d_small = _diffs(small, f"{c}/{SMALL_GROUP}", f"{r}/{SMALL_GROUP}")
+        d_small = outcome_diffs(small, f"{c}/{SMALL_GROUP}", f"{r}/{SMALL_GROUP}")
         out.append({"claim": f"{NAMES[c]} beats {NAMES[r]}",
                     f"paper Δ{reg.OUTCOME}": _paper(c, r),
                     f"small Δ{reg.OUTCOME} (not registered)": f"{delta_text(d_small)} ({d_small.size} seeds)",
@@ -84,10 +76,8 @@ def replace_block(text: str, block: str, where: str) -> str:
     return text[:start + len(BEGIN)] + "\n" + block + "\n" + text[end:]
 
 
-def write_verdicts(root: Path, doc: Path, size: str = "fleet",
-                   command: str = "fltp experiment verdicts --write docs/results.md") -> str:
-    """Rebuild the verdict block of `doc` (atomically); returns the block."""
-    block = markdown(verdict_table(root, size), command)
+def write_verdicts(root: Path, doc: Path, size: str = "fleet") -> None:
+    """Rebuild the verdict block of `doc` (atomically)."""
+    block = markdown(verdict_table(root, size), "fltp experiment verdicts --write docs/results.md")
     atomic_write_text(doc, replace_block(doc.read_text(), block, str(doc)))
-    return block
 
