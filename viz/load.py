@@ -65,7 +65,7 @@ class RunData:
     """One run's round log as tables.
 
     eval: one row per evaluated round: round + one column per metric ("minADE", "minADE/E", ...).
-    train: round, id, loss, num_examples, duration_s.  selection: round, id, rule.
+    train: round, id, loss, num_examples, duration_s, update_norm (‖w_c − w‖; NaN in logs from before it).  selection: round, id, rule.
     clients: id, num_examples, kappa_mean, city.  config: the /fl/run config (kebab-case keys).
     timing: one row per round with a timing record: round, queries (clients asked for values that round),
     and each logged phase in seconds ("query_s", "train_s", ...; NaN where a round did not log it).
@@ -131,6 +131,7 @@ def load_run(run: str | Path) -> RunData:
             "loss": float(c["loss"]),
             "num_examples": int(c["num_examples"]),
             "duration_s": float(c["duration_s"]),
+            "update_norm": float(c.get("update_norm", float("nan"))),
         }
         for m in log.get("/fl/round/train", [])
         for c in m["clients"]
@@ -170,7 +171,7 @@ def load_run(run: str | Path) -> RunData:
         metadata,
         seed,
         eval_df.reset_index(drop=True),
-        _frame(train, ["round", "id", "loss", "num_examples", "duration_s"]),
+        _frame(train, ["round", "id", "loss", "num_examples", "duration_s", "update_norm"]),
         _frame(selection, ["round", "id", "rule"]),
         _frame(sorted(clients.values(), key=lambda c: c["id"]), ["id", "num_examples", "kappa_mean", "city"]),
         (pd.DataFrame(timing) if timing else _frame([], ["round", "queries"]))

@@ -6,7 +6,7 @@ Topics (schemas in `SCHEMAS`, documented in docs/mcap-schema.md):
   /fl/clients           per-client K_c, κ̄_c, city (once, after the complexity protocol)
   /fl/round/candidates  the query pool and every value used by the selector
   /fl/round/selection   the selected ids and the rule that chose each
-  /fl/round/train       per-client loss, examples, duration
+  /fl/round/train       per-client loss, examples, duration, update norm
   /fl/round/eval        server-side validation metrics, overall and per stratum
   /fl/round/failures    clients that errored, timed out or sent a rejected update
   /fl/round/update-privacy  the DP accountant's cumulative epsilon at delta after the round (DP runs with one)
@@ -80,7 +80,8 @@ SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
     "/fl/round/train": (
         "fltp.Train",
         _obj({"round": _INT, "clients": {"type": "array", "items": _obj(
-            {"id": _INT, "loss": _NUM, "num_examples": _INT, "duration_s": _NUM})}}),
+            {"id": _INT, "loss": _NUM, "num_examples": _INT, "duration_s": _NUM, "update_norm": _NUM},
+            ["id", "loss", "num_examples", "duration_s"])}}),
     ),
     "/fl/round/eval": (
         "fltp.Eval",

@@ -49,6 +49,13 @@ def float_arrays(reference: Arrays) -> list[str]:
     return [key for key, ref in reference.items() if np.issubdtype(np.asarray(ref).dtype, np.floating)]
 
 
+def update_norm(update: Arrays, reference: Arrays, keys: Sequence[str]) -> float:
+    """‖update − reference‖₂ over the arrays `keys` (the float arrays): the size of one client's change, what DP's
+    clipping norm and `max-update-norm` bound."""
+    return float(np.sqrt(sum(float(np.sum((np.asarray(update[k], np.float64) - np.asarray(reference[k], np.float64))
+                                          ** 2)) for k in keys)))
+
+
 def flatten(update: Arrays, keys: Sequence[str]) -> np.ndarray:
     """(P,) the arrays `keys` of one update, raveled and concatenated in that order (their common dtype)."""
     return np.concatenate([np.asarray(update[key]).ravel() for key in keys]) if keys else np.zeros(0)

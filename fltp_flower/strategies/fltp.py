@@ -24,7 +24,13 @@ from fltp_flower.data.complexity import NormConstants
 from fltp_flower.recording.mcap_log import RoundLog
 from fltp_flower.strategies import aggregators as A
 from fltp_flower.strategies import reports as R
-from fltp_flower.strategies.aggregate import RunningFedAvg, flatten, float_arrays, validate_update
+from fltp_flower.strategies.aggregate import (
+    RunningFedAvg,
+    flatten,
+    float_arrays,
+    update_norm,
+    validate_update,
+)
 from fltp_flower.strategies.messaging import in_flight_limit, send_and_receive
 from fltp_flower.strategies.registration import ClientInfo, Registration
 from fltp_flower.strategies.selectors import KAPPA, LOSS, NUM_EXAMPLES, BaseSelector
@@ -296,6 +302,7 @@ class FLTPStrategy(Registration, FedAvg):
         content = RecordDict({"arrays": self._wire(arrays), "config": cfg})
         running = RunningFedAvg(reference, [weights[c] for c in order], float_keys) if agg is None else None
         kept: dict[int, dict[str, np.ndarray]] = {}
+        norms: dict[int, float] = {}  # ‖w_c − w‖ of each accepted update, as the server received it
 
         def prepare(cid: int, rec: RecordDict) -> tuple[str | None, Any]:
             """As the reply is taken: its arrays decoded and checked, then folded into the running FedAvg (or
@@ -303,6 +310,7 @@ class FLTPStrategy(Registration, FedAvg):
             reason, update, scalars = _check_train_reply(rec, reference, self.max_update_norm,
                                                          self.clients[cid].num_examples)
             if reason is None:
+                norms[cid] = update_norm(update, reference, float_keys)
                 if running is not None:
                     running.add(flatten(update, float_keys), weights[cid])
                 else:
@@ -313,7 +321,7 @@ class FLTPStrategy(Registration, FedAvg):
         ok, failed = self._ask(grid, nodes, P.TRAIN, content, self.query_timeout, prepare=prepare, in_order=True)
         self.timing["train_s"] = time.perf_counter() - start
         start = time.perf_counter()
-        results = [{"id": cid, "loss": loss, "num_examples": count, "duration_s": duration}
+        results = [{"id": cid, "loss": loss, "num_examples": count, "duration_s": duration, "update_norm": norms[cid]}
                    for cid, (loss, count, duration) in sorted(ok.items())]
         self._record("/fl/round/train", {"round": server_round, "clients": results})
         self._record_failures(server_round, "train", failed)

@@ -189,6 +189,23 @@ def test_dp_runs_record_their_settings_and_the_accounted_epsilon(runs: dict[str,
     assert not client["/fl/round/update-privacy"]
 
 
+def _norms(run: Path, rnd: int = 1) -> dict[int, float]:
+    (train,) = [m for m in read_log(run / "rounds.mcap")["/fl/round/train"] if m["round"] == rnd]
+    return {c["id"]: c["update_norm"] for c in train["clients"]}
+
+
+def test_the_round_log_records_each_update_norm_as_the_server_received_it(runs: dict[str, Path]) -> None:
+    step = float(np.linalg.norm(_final(runs["builtin"]) - _initial()))
+    plain, clipped = _norms(runs["builtin"]), _norms(runs["dp-client"])
+    assert sorted(plain) == sorted(clipped) and min(plain.values()) > 2 * CLIP
+    assert step <= max(plain.values()) * (1 + 1e-6)  # a weighted mean moves no further than its farthest update
+    assert all(n <= CLIP * (1 + 1e-4) for n in clipped.values()), clipped  # clipped on the vehicle
+    # the attacker sends g - 30 (t - g): the same local update as its honest run, 30 times as long
+    honest, poisoned = _norms(runs["honest-fedavg"]), _norms(runs["poisoned-fedavg"])
+    assert poisoned[0] == pytest.approx(30 * honest[0], rel=1e-3)
+    assert {c: poisoned[c] for c in (1, 2, 3)} == pytest.approx({c: honest[c] for c in (1, 2, 3)}, rel=1e-6)
+
+
 def _min_ade(run: Path) -> dict[int, float]:
     log = read_log(run / "rounds.mcap")
     assert not log["/fl/round/failures"], log["/fl/round/failures"]  # the poisoned update passes every check
