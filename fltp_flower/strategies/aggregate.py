@@ -18,8 +18,6 @@ def validate_update(update: Arrays, reference: Arrays, max_norm: float = 0.0) ->
     missing, extra = set(reference) - set(update), set(update) - set(reference)
     if missing or extra:
         return f"keys differ from the global model (missing {sorted(missing)[:3]}, extra {sorted(extra)[:3]})"
-    bounded = max_norm > 0
-    sq = 0.0
     for key, ref in reference.items():
         arr = update[key]
         if arr.shape != ref.shape:
@@ -29,10 +27,8 @@ def validate_update(update: Arrays, reference: Arrays, max_norm: float = 0.0) ->
                 return f"{key}: dtype {arr.dtype} is not floating"
             if not np.all(np.isfinite(arr)):
                 return f"{key}: non-finite values"
-            if bounded:
-                sq += float(np.sum((arr.astype(np.float64) - ref.astype(np.float64)) ** 2))
-    if bounded and np.sqrt(sq) > max_norm:
-        return f"update norm {np.sqrt(sq):.3g} exceeds the bound {max_norm:.3g}"
+    if max_norm > 0 and (norm := update_norm(update, reference, float_arrays(reference))) > max_norm:
+        return f"update norm {norm:.3g} exceeds the bound {max_norm:.3g}"
     return None
 
 

@@ -5,7 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fltp_flower.strategies.aggregate import RunningFedAvg, fedavg, flatten, float_arrays, validate_update
+from fltp_flower.strategies.aggregate import (
+    RunningFedAvg,
+    fedavg,
+    flatten,
+    float_arrays,
+    update_norm,
+    validate_update,
+)
 
 REF = {"w": np.zeros((2, 2), np.float32), "b": np.zeros(3, np.float32), "steps": np.array([7], np.int64)}
 
@@ -55,6 +62,13 @@ def test_validate_update_norm_bound() -> None:
     assert validate_update(update, REF, max_norm=3.0) is None
     assert "exceeds the bound" in (validate_update(update, REF, max_norm=1.5) or "")
     assert validate_update(update, REF) is None
+
+
+def test_update_norm_is_the_l2_norm_of_the_float_change_only() -> None:
+    update = {"w": np.full((2, 2), 1.5, np.float32), "b": np.array([0.0, -2.0, 0.0], np.float32),
+              "steps": np.array([1007], np.int64)}  # an integer buffer's change does not count
+    assert update_norm(update, REF, float_arrays(REF)) == pytest.approx(np.sqrt(4 * 1.5**2 + 2.0**2))
+    assert update_norm(REF, REF, float_arrays(REF)) == 0.0
 
 
 def test_fedavg_equals_the_per_array_formula_bit_for_bit() -> None:
