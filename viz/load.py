@@ -65,7 +65,8 @@ class RunData:
     """One run's round log as tables.
 
     eval: one row per evaluated round: round + one column per metric ("minADE", "minADE/E", ...).
-    train: round, id, loss, num_examples, duration_s, update_norm (‖w_c − w‖; NaN in logs from before it).  selection: round, id, rule.
+    train: round, id, loss, num_examples, duration_s, update_norm (‖w_c − w‖; NaN in logs from before it).
+    selection: round, id, rule.
     clients: id, num_examples, kappa_mean, city.  config: the /fl/run config (kebab-case keys).
     timing: one row per round with a timing record: round, queries (clients asked for values that round),
     and each logged phase in seconds ("query_s", "train_s", ...; NaN where a round did not log it).
