@@ -31,10 +31,13 @@ BASE: dict[str, dict[str, Any]] = {
 # `fleet`: a federation where the selection rules have room to differ (issue 26): C = 50, f1 = 0.1 (k1 = 5) as in
 # the paper, alpha = 0.1, >= 500 validation scenes, from a random model. PROVISIONAL until the pilot (seeds 101 and
 # 102, which no reported table uses) has run: docs/preregistration.md then fixes these settings before any run
-# that is reported.
-BASE["fleet"] = {"data": "synthetic:large", "model": "hivt-64", "num-server-rounds": 20, "f1": 0.1, "f2": 1.0,
+# that is reported. The pilot runs R = 24: the learning rate is constant and no rule depends on R, so its
+# evaluations at rounds 16 and 20 are those of runs with R = 16 and 20, and §4 picks R from them. The round
+# timeout is 1800 s (not 600): at C = 50 on 2 cores, first contact and the largest client (1,765 scenes) took
+# longer than 600 s in the partial pilot, and a timed-out client is a lost update.
+BASE["fleet"] = {"data": "synthetic:large", "model": "hivt-64", "num-server-rounds": 24, "f1": 0.1, "f2": 1.0,
                  "local-epochs": 1, "batch-size": 32, "lr": 0.003, "alpha": 0.1, "val-size": 600,
-                 "eval-interval": 4, "record-scenes": 0, "loss-sample": 32}
+                 "eval-interval": 4, "record-scenes": 0, "loss-sample": 32, "round-timeout": 1800.0}
 CLIENTS = {"small": 10, "paper": 100, "fleet": 50}
 PILOT_SEEDS = (101, 102)  # the `fleet` pilot's seeds: chosen before any run, reported in no table
 SMOKE = {"data": "synthetic:tiny", "model": "hivt-64", "num-server-rounds": 2, "f1": 0.5, "local-epochs": 1,
