@@ -21,6 +21,7 @@ from fltp_flower.experiments.resume import (
     begun_with_this_code,
     code_digest,
     complete_log,
+    lost_replies,
     one_process,
     resumable_run,
 )
@@ -38,7 +39,8 @@ def run_job(job: Job, flwr_home: Path, runs: Path, progress: Callable[[str], Non
     delete `work_dir` (weights). What an earlier attempt left in `work_dir` (`resumable_run`) is resumed after its
     last completed round (same code and config: the result of an uninterrupted run), taken as it is when it
     finished, or deleted. One process at a time per job (a lock beside `work_dir`). RuntimeError naming the job
-    when the run fails (its run folder is kept, to be resumed)."""
+    when the run fails (its run folder is kept, to be resumed), or when it finished but lost client replies
+    (`lost_replies`: its folder is set aside, the job starts afresh next time)."""
     with one_process(job, work_dir):
         _run_job_locked(job, flwr_home, runs, progress, timeout_s, base_env, keep_model, work_dir, stop)
 
@@ -67,6 +69,14 @@ def _run_job_locked(job: Job, flwr_home: Path, runs: Path, progress: Callable[[s
     if log is None or not complete_log(log, job.cell.length) or not (run_folder / "final_model.pt").exists():
         raise RuntimeError(f"{job.cell.name} seed {job.seed}: the run did not finish (run folder "
                            f"{run_folder or 'none'}, kept to be resumed)")
+    lost = lost_replies(log)
+    if lost:  # not the configured experiment: a client's update or selection value is missing from those rounds
+        rejected = work_dir.with_name(f"{work_dir.name}.rejected-{time.strftime('%Y%m%d-%H%M%S')}")
+        work_dir.rename(rejected)
+        raise RuntimeError(
+            f"{job.cell.name} seed {job.seed}: the run lost client replies in {len(lost)} rounds (round, phase, "
+            f"count: {', '.join(map(str, lost[:5]))}{' ...' if len(lost) > 5 else ''}), e.g. a ClientApp killed "
+            f"for memory; not taken as a result. Its folder moved to {rejected}; the next attempt starts afresh")
     copy_atomic(log, job.log)
     if keep_model is not None:
         copy_atomic(run_folder / "final_model.pt", keep_model)

@@ -1,6 +1,6 @@
 """Resuming a job: the code a job's work folder was begun with (`code.sha1`), what an earlier attempt left
 there (finished, resumable, nothing, or to be discarded), whether a round log is complete, and the job's lock
-(one process at a time per job)."""
+(one process at a time per job), and the client replies a finished run lost."""
 
 from __future__ import annotations
 
@@ -16,6 +16,7 @@ from fltp_flower.config import RunConfig
 from fltp_flower.data.errors import DataError
 from fltp_flower.data.files import file_lock
 from fltp_flower.experiments.jobs import REPO, Job, read_finished_log
+from fltp_flower.recording.mcap_log import read_run_log
 
 CODE_FILE = "code.sha1"  # in a job's work folder: the code its run folder was started with
 
@@ -73,6 +74,22 @@ def complete_log(log: Path, rounds: int) -> bool:
     topics = read_finished_log(log, rounds) if log.is_file() else None
     return topics is not None and [int(m.get("round", -1)) for m in topics.get("/fl/round/selection", [])] == list(
         range(1, rounds + 1))
+
+
+def lost_replies(log: Path) -> list[tuple[int, str, int]]:
+    """(round, phase, count) of the client replies a round log records as lost: an error reply (a ClientApp that
+    raised or a Ray worker killed, e.g. for memory) or no reply before the timeout. An update the server rejected
+    (`max-update-norm`, non-finite weights) is not lost: the rule did that on purpose."""
+    topics = read_run_log(log)
+    lost = []
+    for m in topics.get("/fl/round/failures", []):
+        n = sum(1 for f in m.get("failures", []) if str(f.get("reason", "")).startswith(LOST_REASONS))
+        if n:
+            lost.append((int(m["round"]), str(m["phase"]), n))
+    return lost
+
+
+LOST_REASONS = ("error ", "no reply")  # the reasons `FLTPStrategy._ask` gives for a lost reply
 
 
 @contextmanager
