@@ -9,7 +9,8 @@ from pathlib import Path
 from fltp_flower.experiments.resume import lost_replies
 from fltp_flower.recording.mcap_log import RoundLog
 
-PILOT = Path(__file__).resolve().parents[1] / "docs" / "logs" / "pilot-fleet"
+REPO = Path(__file__).resolve().parents[1]
+PILOT = REPO / "docs" / "logs" / "pilot-fleet"
 
 
 def test_the_pilot_run_hit_by_the_memory_monitor_is_flagged_and_the_clean_one_is_not() -> None:
@@ -17,7 +18,7 @@ def test_the_pilot_run_hit_by_the_memory_monitor_is_flagged_and_the_clean_one_is
     assert lost[0] == (12, "train", 1)
     assert [r for r, phase, _ in lost if phase == "train"] == list(range(12, 25))
     assert max(n for _, phase, n in lost if phase == "query") >= 40  # most of the 50 clients' selection values
-    assert lost_replies(PILOT / "random-seed101-8c54fb46.mcap") == []
+    assert lost_replies(REPO / "experiments" / "decisive" / "fleet" / "random" / "seed101-8c54fb46.mcap") == []
 
 
 def test_a_rejected_update_is_not_a_lost_reply_but_a_timeout_is(tmp_path: Path) -> None:
