@@ -25,3 +25,9 @@ DURATION = "duration-s"
 SERVER_ROUND = "server-round"
 SEED = "seed"
 PROXIMAL_MU = "proximal-mu"  # train config from Flower's FedProx: the proximal term's weight
+
+# Reasons the server records for a reply it did not get (`/fl/round/failures`): an error reply ("error <code>:
+# <reason>") or none before the timeout. A study run with either is not taken as a result (`lost_replies`).
+ERROR_REPLY = "error"
+NO_REPLY = "no reply before the timeout"
+LOST_REPLY_PREFIXES = (f"{ERROR_REPLY} ", NO_REPLY)

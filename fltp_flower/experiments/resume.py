@@ -16,6 +16,7 @@ from fltp_flower.config import RunConfig
 from fltp_flower.data.errors import DataError
 from fltp_flower.data.files import file_lock
 from fltp_flower.experiments.jobs import REPO, Job, read_finished_log
+from fltp_flower.protocol import LOST_REPLY_PREFIXES
 from fltp_flower.recording.mcap_log import read_run_log
 
 CODE_FILE = "code.sha1"  # in a job's work folder: the code its run folder was started with
@@ -83,13 +84,10 @@ def lost_replies(log: Path) -> list[tuple[int, str, int]]:
     topics = read_run_log(log)
     lost = []
     for m in topics.get("/fl/round/failures", []):
-        n = sum(1 for f in m.get("failures", []) if str(f.get("reason", "")).startswith(LOST_REASONS))
+        n = sum(1 for f in m.get("failures", []) if str(f.get("reason", "")).startswith(LOST_REPLY_PREFIXES))
         if n:
             lost.append((int(m["round"]), str(m["phase"]), n))
     return lost
-
-
-LOST_REASONS = ("error ", "no reply")  # the reasons `FLTPStrategy._ask` gives for a lost reply
 
 
 @contextmanager

@@ -154,7 +154,7 @@ class FLTPStrategy(Registration, FedAvg):
         def take(index: int, reply: Message) -> None:
             cid = ids[index]
             if reply.has_error():
-                failed[cid] = f"error {reply.error.code}: {reply.error.reason}"
+                failed[cid] = f"{P.ERROR_REPLY} {reply.error.code}: {reply.error.reason}"
                 return
             if check_id:
                 try:
@@ -181,7 +181,7 @@ class FLTPStrategy(Registration, FedAvg):
                              in_order=in_order, max_held=held)
         for cid in ids:
             if cid not in ok and cid not in failed:
-                failed[cid] = "no reply before the timeout"
+                failed[cid] = P.NO_REPLY
         return ok, failed
 
     def _record(self, topic: str, message: dict[str, Any]) -> None:
